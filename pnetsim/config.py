@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from pnetsim.constitutive import parse_material
+from pnetsim.constitutive import VonMises, parse_material
 from pnetsim.constitutive.model import ConstitutiveModel
 from pnetsim.errors import SceneError
 
@@ -206,6 +206,8 @@ class EnergyConfig:
 
     network: Path | None = None
     """TorchScript PlasticityNet file, or None for ``energy = "elastic"`` (NN = ψ)."""
+    condensed: bool = False
+    """``energy = "condensed"``: von Mises's exact one-step potential, no F₀ loop."""
     mu_s: float | None = None
     """Stability regularizer μ_s, Pa; None means the material's shear modulus."""
 
@@ -350,7 +352,9 @@ def _energy(
     key = f"materials.{name}"
     energy = table.get("energy", "elastic")
     if not isinstance(energy, str) or not energy:
-        raise SceneError(f"{key}.energy", f'expected "elastic" or a model file, got {energy!r}')
+        raise SceneError(
+            f"{key}.energy", f'expected "elastic", "condensed" or a model file, got {energy!r}'
+        )
     mu_s = table.get("mu_s")
     if not model.is_plastic:
         for k in ("energy", "mu_s"):
@@ -365,6 +369,17 @@ def _energy(
         mu_s = float(mu_s)
     if energy == "elastic":
         return EnergyConfig(network=None, mu_s=mu_s)
+    if energy == "condensed":
+        if not isinstance(model, VonMises):
+            raise SceneError(
+                f"{key}.energy",
+                '"condensed" exists for plasticity = "von_mises" on stvk_hencky only (its '
+                'radial return is a closest-point projection); use "elastic" or a '
+                "PlasticityNet file",
+            )
+        if mu_s is not None:
+            raise SceneError(f"{key}.mu_s", 'energy = "condensed" has no F0 loop; remove mu_s')
+        return EnergyConfig(condensed=True)
     path = Path(energy)
     if not path.is_absolute():
         path = (base_dir or Path.cwd()) / path

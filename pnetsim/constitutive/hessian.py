@@ -185,6 +185,40 @@ def _neo_hookean_principal(sig, d, mu, lam, jmin, borden, A, ls, la):
             k += 1
 
 
+@njit(cache=True, inline="always")
+def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
+    """A, (ls, la) of von Mises's condensed energy W on StVK-Hencky (``VonMises``).
+
+    With ``e = dev l``, ``s = ‖e‖``: elastic (Hencky) while ``s ≤ radius``; beyond it the
+    return scales the deviatoric stress to ``2μ g(s) e/s``, ``g = radius + k (s − radius)``.
+    That stress is Hencky's with ``μ' = μβ``, ``λ' = λ + 2μ(1 − β)/d`` (β = g/s), so the pair
+    eigenvalues (first derivatives only) are Hencky's with (μ', λ'); the log-space tangent
+    adds ``2μ(k − β) e eᵀ/s²`` to theirs, i.e. ``Aᵢⱼ += 2μ(k − β) eᵢeⱼ/(s² sᵢsⱼ)`` signed.
+    """
+    l0 = math.log(max(abs(sig[0]), smin))
+    l1 = math.log(max(abs(sig[1]), smin))
+    l2 = math.log(max(abs(sig[2]), smin)) if d == 3 else 0.0
+    m = (l0 + l1 + l2) / d
+    e = (l0 - m, l1 - m, l2 - m if d == 3 else 0.0)
+    s = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    if s <= radius:
+        _hencky_principal(sig, d, mu, lam, smin, A, ls, la)
+        return
+    beta = (radius + k * (s - radius)) / s
+    _hencky_principal(sig, d, mu * beta, lam + 2.0 * mu * (1.0 - beta) / d, smin, A, ls, la)
+    w = 2.0 * mu * (k - beta) / (s * s)
+    # fᵢ = eᵢ ∂lᵢ/∂σᵢ (0 on a clamped axis, where lᵢ is constant).
+    f0 = e[0] * math.copysign(1.0, sig[0]) / abs(sig[0]) if abs(sig[0]) > smin else 0.0
+    f1 = e[1] * math.copysign(1.0, sig[1]) / abs(sig[1]) if abs(sig[1]) > smin else 0.0
+    f2 = 0.0
+    if d == 3 and abs(sig[2]) > smin:
+        f2 = e[2] * math.copysign(1.0, sig[2]) / abs(sig[2])
+    f = (f0, f1, f2)
+    for i in range(d):
+        for j in range(d):
+            A[i, j] += w * f[i] * f[j]
+
+
 # --------------------------------------------------------------------------- PSD projection
 
 
@@ -302,8 +336,8 @@ def _assemble(U, V, A, ls, la, d, M, T, out, q):
 
 
 @njit(cache=True, inline="always")
-def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T):
-    """out[q] for one particle; inlined with a literal ``d`` so the small loops unroll."""
+def _load_svd(F, q, d, U, V, sig):
+    """U, σ, V ← the rotation-signed SVD of F[q] (``d`` literal, so the copies unroll)."""
     if d == 2:
         r2 = svd2(F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1])
         U[0, 0], U[0, 1], U[1, 0], U[1, 1] = r2[0], r2[1], r2[2], r2[3]
@@ -316,10 +350,11 @@ def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, s
                 U[i, j] = r3[3 * i + j]
                 V[i, j] = r3[12 + 3 * i + j]
             sig[i] = r3[9 + i]
-    if code == HENCKY:
-        _hencky_principal(sig, d, mu, lam, smin, A, ls, la)
-    else:
-        _neo_hookean_principal(sig, d, mu, lam, jmin, code == NEO_HOOKEAN_BORDEN, A, ls, la)
+
+
+@njit(cache=True, inline="always")
+def _project_and_assemble(d, project, U, V, A, W, ls, la, M, T, out, q):
+    """Clamp A's and the pair eigenvalues at 0 (``project``), then out[q] ← M K Mᵀ."""
     if project:
         if d == 2:
             _project2(A)
@@ -329,6 +364,17 @@ def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, s
             ls[k] = max(ls[k], 0.0)
             la[k] = max(la[k], 0.0)
     _assemble(U, V, A, ls, la, d, M, T, out, q)
+
+
+@njit(cache=True, inline="always")
+def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T):
+    """out[q] for one particle; inlined with a literal ``d`` so the small loops unroll."""
+    _load_svd(F, q, d, U, V, sig)
+    if code == HENCKY:
+        _hencky_principal(sig, d, mu, lam, smin, A, ls, la)
+    else:
+        _neo_hookean_principal(sig, d, mu, lam, jmin, code == NEO_HOOKEAN_BORDEN, A, ls, la)
+    _project_and_assemble(d, project, U, V, A, W, ls, la, M, T, out, q)
 
 
 @njit(cache=True)
@@ -357,3 +403,29 @@ def energy_hessian_batch(F, out, code, mu, lam, smin, jmin, project):
             _hessian_row(
                 F, q, out, 3, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T
             )
+
+
+@njit(cache=True)
+def radial_return_hessian_batch(F, radius, k, out, mu, lam, smin, project):
+    """out[q] ← ∂²W/∂F² of von Mises's condensed energy (``_radial_return_principal``) with
+    yield radius ``radius[q]`` (log strain) and hardening ratio ``k``, PSD-projected if
+    ``project``. Scratch is allocated once per call."""
+    U = np.empty((3, 3))
+    V = np.empty((3, 3))
+    A = np.empty((3, 3))
+    W = np.empty((3, 3))
+    sig = np.zeros(3)
+    ls = np.empty(3)
+    la = np.empty(3)
+    M = np.empty((9, 9))
+    T = np.empty((9, 9))
+    d = F.shape[1]
+    for q in range(F.shape[0]):
+        if d == 2:
+            _load_svd(F, q, 2, U, V, sig)
+            _radial_return_principal(sig, 2, mu, lam, smin, radius[q], k, A, ls, la)
+            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
+        else:
+            _load_svd(F, q, 3, U, V, sig)
+            _radial_return_principal(sig, 3, mu, lam, smin, radius[q], k, A, ls, la)
+            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)

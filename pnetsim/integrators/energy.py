@@ -1,6 +1,8 @@
 """Per-particle energies Ψ(F) the implicit solver minimizes (docs/method.md §3–4).
 
 - Elastic materials: Ψ = ψ(F), the material's own hyperelastic energy (exact Newton).
+- von Mises with ``energy = "condensed"``: Ψ = W(F; qⁿ), the exact potential of one radial
+  return (``CondensedEnergy``): exact Newton on the plastic step, no F₀ loop.
 - Plastic materials: the relaxed energy, locally exact at the expansion point F₀
   (Li et al. 2022, "PlasticityNet"):
 
@@ -47,6 +49,9 @@ class ElasticEnergy:
     def __init__(self, model: ConstitutiveModel) -> None:
         self.model = model
 
+    def begin(self, state: np.ndarray) -> None:
+        """No-op: ψ has no state."""
+
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """No-op: elasticity has no expansion point."""
 
@@ -58,6 +63,35 @@ class ElasticEnergy:
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         return self.model.energy_hessian(F, project=True)
+
+
+class CondensedEnergy:
+    """Ψ(F) = W(F; qⁿ), the condensed energy of one radial return (``energy = "condensed"``,
+    von Mises only: ``VonMises.condensed_energy``). ∂W/∂F = G(F) exactly, so the minimizer is
+    the plastic step itself: no expansion point, no μ_s, no F₀ loop; the Newton matrix is the
+    consistent tangent, PSD-projected."""
+
+    relaxed = False
+
+    def __init__(self, model) -> None:
+        self.model = model
+        self.state: np.ndarray | None = None
+
+    def begin(self, state: np.ndarray) -> None:
+        """Freeze the step's hardening state qⁿ (the yield radius of W)."""
+        self.state = state
+
+    def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
+        """No-op: W has no expansion point."""
+
+    def density(self, F: np.ndarray) -> np.ndarray:
+        return self.model.condensed_energy(F, self.state)
+
+    def stress(self, F: np.ndarray) -> np.ndarray:
+        return self.model.condensed_stress(F, self.state)
+
+    def hessian(self, F: np.ndarray) -> np.ndarray:
+        return self.model.condensed_hessian(F, self.state, project=True)
 
 
 class RelaxedEnergy:
@@ -82,6 +116,9 @@ class RelaxedEnergy:
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
         self.outside = 0
+
+    def begin(self, state: np.ndarray) -> None:
+        """No-op: h comes with each expansion point."""
 
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """Set the expansion point: h ← state of Z(F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the

@@ -47,7 +47,7 @@ from pnetsim.errors import PnetsimError, SceneError, SimulationError
 from pnetsim.grid import Grid
 from pnetsim.integrators.anderson import Anderson
 from pnetsim.integrators.base import ParticleGridStages
-from pnetsim.integrators.energy import ElasticEnergy, RelaxedEnergy
+from pnetsim.integrators.energy import CondensedEnergy, ElasticEnergy, RelaxedEnergy
 from pnetsim.integrators.potential import IncrementalPotential
 from pnetsim.particles import ParticleSet
 
@@ -424,6 +424,8 @@ def _energy_for(
     """The energy the solver minimizes for one material (``energy`` and ``mu_s`` keys)."""
     if not model.is_plastic:
         return ElasticEnergy(model)
+    if config.condensed:
+        return CondensedEnergy(model)
     network = None
     if config.network is not None:
         from pnetsim.nn import load_energy

@@ -58,6 +58,8 @@ class IncrementalPotential:
         self.mass = self.system.dof_mass
         self.F = np.empty_like(particles.F)
         self.P = np.empty_like(particles.F)
+        for i, sl in groups:
+            self.energies[i].begin(particles.state[sl])
         self.set_fixed(fixed)
 
     def set_fixed(self, fixed: np.ndarray) -> None:

@@ -208,6 +208,48 @@ def test_converged_fixed_point_balances_momentum_with_return_mapped_stresses():
     imp.destroy()
 
 
+METAL = {
+    "elasticity": "stvk_hencky",
+    "plasticity": "von_mises",
+    "E": 1.0e5,
+    "nu": 0.3,
+    "rho": 1000.0,
+    "yield_stress": 300.0,
+    "hardening_modulus": 2.0e3,
+}
+
+
+def test_condensed_von_mises_is_the_f0_loop_fixed_point_in_one_solve():
+    """energy = "condensed" (∂W/∂F = G exactly) and the F₀ loop with NN = ψ solve one step."""
+
+    def drop(energy: str) -> dict:
+        data = scene_dict(
+            2,
+            materials={"m": METAL | {"energy": energy}},
+            boundary={"default": "separate", "y_min": "sticky"},
+            bodies=[_box(2, [0.35, 3 / 32], [0.6, 0.3], velocity=[0.0, -1.0])],
+            integrator={"dt": 1e-3, "type": "implicit", "tolerance": 1e-8,
+                        "max_fixed_point_iterations": 400},
+            time={"end": 0.1},
+        )  # fmt: skip
+        return build(data, comm=MPI.COMM_SELF)
+
+    (scene, loop), (_, condensed) = drop("elastic"), drop("condensed")
+    for _ in range(5):  # lands on the sticky floor at 1 m/s and flattens plastically
+        loop.step(scene.integrator.dt)
+        condensed.step(scene.integrator.dt)
+    a, b = (
+        gather_by_id(loop.particles, MPI.COMM_SELF),
+        gather_by_id(condensed.particles, MPI.COMM_SELF),
+    )
+    assert a["state"][:, 1].max() > 1e-3  # it yielded
+    assert np.abs(a["x"] - b["x"]).max() < 1e-5 * scene.domain.dx
+    assert condensed.stats["fixed_point"] == condensed.stats["steps"]  # no F₀ loop
+    assert loop.stats["fixed_point"] > 2 * loop.stats["steps"]
+    loop.destroy()
+    condensed.destroy()
+
+
 @pytest.mark.parametrize("nesting", ["solve", "newton"])
 @pytest.mark.parametrize("anderson", [0, 5])
 def test_designs_reach_the_same_step(nesting, anderson):
