@@ -15,10 +15,12 @@ the cutbacks (steps that failed and were retried), the growth of peak memory per
 once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wall-time
 split by stage; ``mat``: how often the active set changed and the matrix and its pattern
 were rebuilt in the timed steps. Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
-resolutions) and ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup).
-PETSc options after ``--`` (e.g. ``-snes_type qn``) go to every implicit worker: a design is
-mostly options once the callbacks exist. ``--energy elastic|random|FILE.pt`` sets every
-plastic material's energy (``random``: the production PlasticityNet architecture with random
+resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup) and
+``metal2d`` (``runs/metal2d.toml``, E = 1e7, at Δt = 1e-3).
+PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
+mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
+plastic material's energy (``condensed``: von Mises materials get their exact one-step
+potential, others NN = ψ; ``random``: the production PlasticityNet architecture with random
 weights, for its cost; its F₀ loop says nothing about a trained one).
 """
 
@@ -42,6 +44,7 @@ SCENES = {
     "sand2d": ("runs/sand2d.toml", 1e-3, 40, 200, 1.0),
     "snow2d": ("runs/snow2d.toml", 1e-3, 40, 200, 1.0),
     "metal2d_stiff": ("runs/metal2d_stiff.toml", 1e-2, 10, 200, 1.0),
+    "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
     "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
     "sand3d": ("runs/sand3d.toml", 1e-3, 5, 20, 1.0),
 }
@@ -93,6 +96,7 @@ def _worker(
     from pnetsim import log
     from pnetsim.boundary import Walls
     from pnetsim.config import EnergyConfig
+    from pnetsim.constitutive import VonMises
     from pnetsim.errors import SimulationError
     from pnetsim.integrators import ExplicitIntegrator, ImplicitIntegrator
     from pnetsim.sampling import sample_particles
@@ -109,6 +113,9 @@ def _worker(
         for name in scene.material_names:
             model = scene.materials[name]
             if not model.is_plastic:
+                continue
+            if energy == "condensed":  # von Mises's exact one-step potential; NN = ψ elsewhere
+                energies[name] = EnergyConfig(condensed=isinstance(model, VonMises))
                 continue
             if energy == "random":  # the production architecture, random weights: cost only
                 from pnetsim.nn import random_energy

@@ -64,8 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--steps", type=int, help="implicit: steps timed per scene")
     bench.add_argument(
         "--energy",
-        help='implicit: "elastic", "random" (random weights, for cost) or a model file for '
-        "every plastic material",
+        help='implicit: "elastic", "condensed" (von Mises), "random" (random weights, for '
+        "cost) or a model file for every plastic material",
     )
     bench.add_argument(
         "--set",
