@@ -63,6 +63,27 @@ MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 LAG_OPTION = "pnetsim_jacobian_per_step"
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
+#: GAMG smoother defaults, chosen by measurement (bench/README.md, "Linear solver settings"):
+#: one SOR sweep as Richardson smoother needs no eigenvalue estimate (Chebyshev's can fail on
+#: a freshly contacting stiff system) and cut CG iterations 1.5–4.5× on the deck scenes.
+GAMG_SMOOTHER = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
+#: CG's relative tolerance: an inexact Newton step, by measurement as above; the velocity
+#: criterion, not the linear solve, decides when a step is done.
+KSP_RTOL = 1e-4
+
+
+def _default_options(prefix: str, values: dict[str, str]) -> None:
+    """Put ``values`` under ``prefix`` into PETSc's options database where the user set none.
+
+    They stay there: GAMG reads its level smoothers' options at PCSetUp, not at
+    setFromOptions. Only pushed when the solver is GAMG, so ``-pc_type lu`` leaves no unused
+    option behind."""
+    opts = PETSc.Options()
+    if opts.getString(prefix + "pc_type", "gamg") != "gamg":
+        return
+    for key, value in values.items():
+        if not opts.hasName(prefix + key):
+            opts.setValue(prefix + key, value)
 
 
 def _global_max_abs(a: np.ndarray, comm: MPI.Comm) -> float:
@@ -162,8 +183,9 @@ class ImplicitIntegrator(ParticleGridStages):
         snes.setObjective(self.potential.objective)
         ksp = snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
-        ksp.setTolerances(rtol=1e-4, max_it=500)
+        ksp.setTolerances(rtol=KSP_RTOL, max_it=500)
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        _default_options("", GAMG_SMOOTHER)
         opts = PETSc.Options()
         self.potential.lag_per_step = opts.getBool(LAG_OPTION, False)
         snes.setFromOptions()
@@ -237,21 +259,15 @@ class ImplicitIntegrator(ParticleGridStages):
         return self.snes.getConvergedReason()
 
     def _create_robust_ksp(self) -> PETSc.KSP:
-        """CG + GAMG with SOR-Richardson smoothing: no eigenvalue estimates, so it cannot turn
-        indefinite; slower per iteration. Options prefix ``robust_``."""
+        """CG + GAMG with SOR-Richardson smoothing (no eigenvalue estimates, whatever the main
+        solver's options say) and up to 2000 iterations. Options prefix ``robust_``."""
         ksp = PETSc.KSP().create(comm=self.grid.comm)
         ksp.setOptionsPrefix(ROBUST_PREFIX)
         ksp.setType(PETSc.KSP.Type.CG)
-        ksp.setTolerances(rtol=1e-4, max_it=2000)
+        ksp.setTolerances(rtol=KSP_RTOL, max_it=2000)
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        opts = PETSc.Options()
-        defaults = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
-        pushed = [k for k in defaults if not opts.hasName(ROBUST_PREFIX + k)]
-        for k in pushed:  # defaults under the prefix, removed again after reading (dolfinx)
-            opts.setValue(ROBUST_PREFIX + k, defaults[k])
+        _default_options(ROBUST_PREFIX, GAMG_SMOOTHER)
         ksp.setFromOptions()
-        for k in pushed:
-            opts.delValue(ROBUST_PREFIX + k)
         return ksp
 
     # ------------------------------------------------------------------------------ stages

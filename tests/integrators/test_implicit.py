@@ -114,6 +114,30 @@ def test_large_dt_is_stable_where_explicit_is_refused():
     imp.destroy()
 
 
+def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
+    """The SOR smoother defaults must survive to PCSetUp (GAMG reads them there)."""
+    from petsc4py import PETSc
+
+    def smoother(user: str | None) -> tuple[str, str]:
+        opts = PETSc.Options()
+        if user:
+            opts.setValue("mg_levels_ksp_type", user)
+        try:
+            scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+            imp.step(scene.integrator.dt)
+            pc = imp.snes.getKSP().getPC()
+            assert pc.getMGLevels() >= 2
+            level = pc.getMGSmoother(1)
+            kinds = level.getType(), level.getPC().getType()
+            imp.destroy()
+            return kinds
+        finally:
+            opts.delValue("mg_levels_ksp_type")
+
+    assert smoother(None) == ("richardson", "sor")
+    assert smoother("chebyshev")[0] == "chebyshev"
+
+
 def test_newton_converges_quadratically_with_the_exact_hessian():
     from petsc4py import PETSc
 
