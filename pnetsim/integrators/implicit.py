@@ -242,6 +242,9 @@ class ImplicitIntegrator(ParticleGridStages):
         freshly contacting system) is retried once with the robust linear solver."""
         reason = self._snes_solve()
         if reason == _R.DIVERGED_LINEAR_SOLVE:
+            # Its smoother defaults enter the database only now: GAMG reads them at PCSetUp,
+            # and defaults nobody reads would be reported as unused options at exit.
+            _default_options(ROBUST_PREFIX, GAMG_SMOOTHER)
             main = self.snes.getKSP()
             self.snes.setKSP(self._robust_ksp)
             try:
@@ -266,7 +269,6 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=KSP_RTOL, max_it=2000)
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        _default_options(ROBUST_PREFIX, GAMG_SMOOTHER)
         ksp.setFromOptions()
         return ksp
 
