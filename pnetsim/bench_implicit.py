@@ -21,7 +21,8 @@ PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
 plastic material's energy (``condensed``: von Mises materials get their exact one-step
 potential, others NN = ψ; ``random``: the production PlasticityNet architecture with random
-weights, for its cost; its F₀ loop says nothing about a trained one).
+weights, for its cost; its F₀ loop says nothing about a trained one). ``--set KEY=VALUE``
+overrides an ``[integrator]`` key; ``--set mu_s=F`` sets μ_s = F·μ on every relaxed energy.
 """
 
 from __future__ import annotations
@@ -105,6 +106,8 @@ def _worker(
     path, dt_implicit, n_implicit, n_explicit, dx_factor = SCENES[case]
     n_implicit = steps or n_implicit
     scene = _load(ROOT / path, dt_implicit, dx_factor)
+    mu_s_factor = [float(p.partition("=")[2]) for p in sets if p.startswith("mu_s=")]
+    sets = [p for p in sets if not p.startswith("mu_s=")]
     scene = replace(
         scene, integrator=replace(scene.integrator, **_overrides(sets, scene.integrator))
     )
@@ -124,6 +127,13 @@ def _worker(
             else:
                 network = None if energy == "elastic" else Path(energy)
             energies[name] = EnergyConfig(network=network)
+        scene = replace(scene, energies=energies)
+    if mu_s_factor:  # μ_s = factor × μ on every relaxed energy
+        energies = dict(scene.energies)
+        for name in scene.material_names:
+            model, config = scene.materials[name], energies.get(name, EnergyConfig())
+            if model.is_plastic and not config.condensed:
+                energies[name] = replace(config, mu_s=mu_s_factor[-1] * model.mu)
         scene = replace(scene, energies=energies)
     comm = MPI.COMM_WORLD
     grid = grid_for_scene(scene, comm)

@@ -72,7 +72,8 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="implicit: override an [integrator] key, e.g. --set anderson_depth=5",
+        help="implicit: override an [integrator] key, e.g. --set anderson_depth=5; "
+        "--set mu_s=F sets mu_s = F times each plastic material's shear modulus",
     )
     bench.add_argument(
         "--reference",

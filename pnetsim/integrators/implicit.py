@@ -63,13 +63,17 @@ MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 LAG_OPTION = "pnetsim_jacobian_per_step"
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
-#: GAMG smoother defaults, chosen by measurement (bench/README.md, "Linear solver settings"):
-#: one SOR sweep as Richardson smoother needs no eigenvalue estimate (Chebyshev's can fail on
-#: a freshly contacting stiff system) and cut CG iterations 1.5–4.5× on the deck scenes.
+#: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
+#: estimate (Chebyshev's can fail on a freshly contacting stiff system).
 GAMG_SMOOTHER = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
-#: CG's relative tolerance: an inexact Newton step, by measurement as above; the velocity
-#: criterion, not the linear solve, decides when a step is done.
-KSP_RTOL = 1e-4
+#: The main solver's GAMG defaults, chosen by measurement (``bench/implicit_designs.sh``,
+#: bench/README.md "Linear solver settings"): the SOR smoother and unsmoothed aggregation
+#: (cheaper set-up, which every Newton step pays) took K from 458/309/52 (Chebyshev/Jacobi,
+#: smoothed aggregation, rtol 1e-4) to 165/224/28 on metal2d/sand2d/snow2d with KSP_RTOL.
+GAMG_DEFAULTS = GAMG_SMOOTHER | {"pc_gamg_agg_nsmooths": "0"}
+#: CG's relative tolerance: inexact Newton steps (the velocity criterion, not the linear solve,
+#: decides when a step is done; Newton iterations per step did not grow).
+KSP_RTOL = 1e-2
 
 
 def _default_options(prefix: str, values: dict[str, str]) -> None:
@@ -185,7 +189,7 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=KSP_RTOL, max_it=500)
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        _default_options("", GAMG_SMOOTHER)
+        _default_options("", GAMG_DEFAULTS)
         opts = PETSc.Options()
         self.potential.lag_per_step = opts.getBool(LAG_OPTION, False)
         snes.setFromOptions()

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The implicit solver's linear-solver settings and remaining designs, measured side by side
+# with `pnetsim bench implicit` (tables in bench/README.md, "Linear solver settings"):
+#   1. GAMG smoothers and CG tolerance (the old Chebyshev/Jacobi smoother, the defaults, and
+#      inexact-Newton/aggregation variants) on metal2d (energy = "condensed"), sand2d and
+#      snow2d (energy = "elastic");
+#   2. quasi-Newton as in HOT (L-BFGS, history 8, initial Hessian one GAMG V-cycle);
+#   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d.
+# Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case; default 6)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+STEPS=${STEPS:-6}
+run() {
+  local title=$1
+  shift
+  echo "### $title"
+  .venv/bin/pnetsim bench implicit --steps "$STEPS" "$@" | grep -v '^$'
+}
+for opts in "-mg_levels_ksp_type chebyshev -mg_levels_pc_type jacobi" "" "-ksp_rtol 1e-2" \
+  "-ksp_rtol 1e-2 -pc_gamg_agg_nsmooths 0" "-ksp_rtol 1e-2 -pc_gamg_reuse_interpolation"; do
+  # shellcheck disable=SC2086
+  run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
+  # shellcheck disable=SC2086
+  run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
+done
+QN="-snes_type qn -snes_qn_type lbfgs -snes_qn_m 8 -snes_qn_scale_type jacobian -ksp_type preonly"
+# shellcheck disable=SC2086
+run "HOT-style L-BFGS: $QN" --cases metal2d --energy condensed $QN
+# shellcheck disable=SC2086
+run "HOT-style L-BFGS, F0 loop around full solves: $QN" --cases sand2d,snow2d --energy elastic \
+  --set nesting=solve $QN
+for f in 1 0.25 0.0625; do
+  run "mu_s = $f mu" --cases sand2d,snow2d --energy elastic --set "mu_s=$f"
+done
