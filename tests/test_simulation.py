@@ -92,3 +92,35 @@ def test_restart_continues_exactly_where_the_run_stopped(dim):
     times_a = [t for _, t, _ in list_frames(tmp / "whole" / "particles.h5")]
     times_b = [t for _, t, _ in list_frames(tmp / "split" / "particles.h5")]
     assert_all_ranks(set(np.round(times_a, 9)) <= set(np.round(times_b, 9)), "frames kept")
+
+
+@pytest.mark.mpi
+def test_implicit_plastic_run_restarts_exactly():
+    """Checkpoints carry what the implicit step needs (v, F^E, the plastic state)."""
+    comm = MPI.COMM_WORLD
+    tmp = shared_tmpdir(comm)
+
+    def column(end: float) -> dict:
+        data = _falling_block(end)
+        data["materials"] = {
+            "soft": {
+                "elasticity": "stvk_hencky",
+                "plasticity": "drucker_prager",
+                "E": 3.0e4,
+                "nu": 0.3,
+                "rho": 1000.0,
+                "friction_angle": 35.0,
+            }
+        }
+        data["integrator"] = {"type": "implicit", "dt": 2e-3}
+        return data
+
+    run(column(0.064), tmp / "whole", comm)
+    run(column(0.032), tmp / "split", comm)
+    run(column(0.064), tmp / "split", comm, restart=True)
+    a, b = read_frame(tmp / "whole" / "particles.h5"), read_frame(tmp / "split" / "particles.h5")
+    assert_all_ranks(a["step"] == b["step"] == 32, f"final steps {a['step']} {b['step']}")
+    assert_all_ranks(a["plastic_strain"].max() > 1e-3, "the block yielded")
+    for key in ("x", "v", "F", "log_jp", "plastic_strain"):
+        scale = max(np.abs(a[key]).max(), 1e-30)
+        assert_all_ranks(np.abs(a[key] - b[key]).max() <= 1e-12 * scale, f"{key} after restart")
