@@ -32,6 +32,7 @@ from pnetsim.constitutive.elasticity import (
     tau_hencky3,
 )
 from pnetsim.constitutive.model import LOG_JP, PLASTIC_STRAIN, STATE_FIELDS, piola_from_kirchhoff
+from pnetsim.constitutive.radial import radial_energy, radial_hessian
 from pnetsim.constitutive.svd import svd, svd2, svd3_row
 
 SQRT_2_3 = math.sqrt(2.0 / 3.0)
@@ -366,13 +367,10 @@ class VonMises(StVKHencky):
 
     # ---------------------------------------------------------------- condensed energy
     # The radial return is a closest-point projection in Hencky's energy norm, so one step of
-    # it has a potential (Ortiz & Stainier 1999, "The variational formulation of viscoplastic
-    # constitutive updates"): W(F; q) = min over the plastic increment of ψ + dissipation, and
-    # ∂W/∂F = G(F) = τ(Z(F)) F⁻ᵀ exactly. With l = log max(|σ|, SIGMA_MIN), e = dev l, s = ‖e‖,
-    # r = sqrt(2/3) σ_Y(q)/(2μ) and k = c/(1 + c), c = sqrt(2/3) ξ/(2μ):
-    #     W = (μ/d + λ/2)(tr l)² + μ min(s, r)² + 2μ r (s − r)₊ + μ k (s − r)₊².
-    # It is what a perfect PlasticityNet would learn (docs/method.md §4): NN = W makes the
-    # correction term vanish, so the implicit step needs neither μ_s nor an F₀ loop.
+    # it has a potential (Ortiz & Stainier 1999): W_r of ``pnetsim.constitutive.radial`` with
+    # r = sqrt(2/3) σ_Y(q)/(2μ) and k = c/(1 + c), c = sqrt(2/3) ξ/(2μ), and ∂W/∂F = G(F)
+    # exactly. It is what a perfect PlasticityNet would learn (docs/method.md §4): NN = W makes
+    # the correction term vanish, so the implicit step needs neither μ_s nor an F₀ loop.
 
     def _radial_constants(self, state: np.ndarray) -> tuple[np.ndarray, float]:
         """(yield radius r per particle in log strain, hardening ratio k)."""
@@ -382,13 +380,7 @@ class VonMises(StVKHencky):
     def condensed_energy(self, F: np.ndarray, state: np.ndarray) -> np.ndarray:
         """W(F; q) per unit reference volume, ``(N,)``: the potential of one radial return."""
         check_batch(F, self.dim)
-        eps = np.log(np.maximum(np.abs(svd(F)[1]), SIGMA_MIN))
-        tr = eps.sum(axis=1)
-        s = np.linalg.norm(eps - tr[:, None] / self.dim, axis=1)
-        r, k = self._radial_constants(state)
-        over = np.maximum(s - r, 0.0)
-        dev = np.minimum(s, r) ** 2 + 2.0 * r * over + k * over**2
-        return self._mu * dev + (self._mu / self.dim + 0.5 * self._lam) * tr**2
+        return radial_energy(F, *self._radial_constants(state), self._mu, self._lam)
 
     def condensed_stress(self, F: np.ndarray, state: np.ndarray) -> np.ndarray:
         """∂W/∂F = G(F) = τ(Z(F)) F⁻ᵀ, the return-mapped stress (F and state untouched)."""
@@ -400,17 +392,10 @@ class VonMises(StVKHencky):
         self, F: np.ndarray, state: np.ndarray, project: bool = True
     ) -> np.ndarray:
         """∂²W/∂F², ``(N, d², d²)`` (F row-major), each block PSD-projected if ``project``:
-        the consistent tangent of the radial return (``hessian.radial_return_hessian_batch``)."""
-        from pnetsim.constitutive.hessian import radial_return_hessian_batch
-
+        the consistent tangent of the radial return."""
         check_batch(F, self.dim)
-        dd = self.dim * self.dim
-        out = np.empty((F.shape[0], dd, dd))
         r, k = self._radial_constants(state)
-        radial_return_hessian_batch(
-            F, np.ascontiguousarray(r), k, out, self._mu, self._lam, SIGMA_MIN, bool(project)
-        )
-        return out
+        return radial_hessian(F, r, k, self._mu, self._lam, project)
 
     def yield_function(self, F: np.ndarray, state: np.ndarray) -> np.ndarray:
         """``y = ‖dev τ‖ − sqrt(2/3) σ_Y(q)`` (Pa)."""
