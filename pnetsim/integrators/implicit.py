@@ -59,7 +59,9 @@ HESSIAN_OPTION = "pnetsim_hessian"
 MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 #: Build the Hessian and its preconditioner once per time step, at the first Newton iteration,
 #: and reuse them for every F₀ iteration of the step (PETSc option; a lagged SPD matrix keeps
-#: Newton a descent method for the energy line search).
+#: Newton a descent method for the energy line search). Default: on when the F₀ loop runs
+#: (measured: sand2d K 212 → 142, metal2d with NN = ψ 397 → 305, snow2d unchanged), off
+#: otherwise, where it would turn Newton into a chord method.
 LAG_OPTION = "pnetsim_jacobian_per_step"
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
@@ -191,7 +193,7 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
         _default_options("", GAMG_DEFAULTS)
         opts = PETSc.Options()
-        self.potential.lag_per_step = opts.getBool(LAG_OPTION, False)
+        self.potential.lag_per_step = opts.getBool(LAG_OPTION, self.relaxed)
         snes.setFromOptions()
         snes.setConvergenceTest(self._converged)
         hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")

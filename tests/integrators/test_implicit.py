@@ -138,6 +138,16 @@ def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
     assert smoother("chebyshev")[0] == "chebyshev"
 
 
+def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
+    """Lagged across F₀ iterations by default; elastic (and condensed) steps stay Newton."""
+    _, elastic = build(_drop(), comm=MPI.COMM_SELF)
+    _, sand = build(_column(), comm=MPI.COMM_SELF)
+    assert not elastic.relaxed and not elastic.potential.lag_per_step
+    assert sand.relaxed and sand.potential.lag_per_step
+    elastic.destroy()
+    sand.destroy()
+
+
 def test_newton_converges_quadratically_with_the_exact_hessian():
     from petsc4py import PETSc
 
