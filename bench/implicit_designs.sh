@@ -5,7 +5,8 @@
 #      inexact-Newton/aggregation variants) on metal2d (energy = "condensed"), sand2d and
 #      snow2d (energy = "elastic");
 #   2. quasi-Newton as in HOT (L-BFGS, history 8, initial Hessian one GAMG V-cycle);
-#   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d.
+#   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d;
+#   4. keeping the Hessian and GAMG for a whole step where the F0 loop runs.
 # Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case; default 6)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,4 +32,11 @@ run "HOT-style L-BFGS, F0 loop around full solves: $QN" --cases sand2d,snow2d --
   --set nesting=solve $QN
 for f in 1 0.25 0.0625; do
   run "mu_s = $f mu" --cases sand2d,snow2d --energy elastic --set "mu_s=$f"
+done
+# 4. The Hessian and GAMG kept for the whole step while the F0 loop runs (now the default there).
+for opts in "-pnetsim_jacobian_per_step false" "-pnetsim_jacobian_per_step true"; do
+  # shellcheck disable=SC2086
+  run "options: $opts" --cases sand2d,snow2d --energy elastic $opts
+  # shellcheck disable=SC2086
+  run "options: $opts" --cases metal2d --energy elastic $opts
 done
