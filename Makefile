@@ -4,7 +4,8 @@
 VENV    ?= .venv
 PY      := $(VENV)/bin/python
 NP      ?= 2
-SCENE   ?= runs/elastic2d.toml
+# The default scene: the 2D sand column, implicit with PlasticityNet models/sand2d.pt, dt = 1e-3.
+SCENE   ?= runs/sand2d_implicit.toml
 OUT     ?= out/$(basename $(notdir $(SCENE)))
 STAMP   := .stamps/bootstrap
 # Open MPI refuses root without these; one thread per rank for BLAS/torch/numba.

@@ -118,3 +118,39 @@ def test_metal_bar_yields_under_impact(tmp_path):
         assert np.max(q[~metal]) == 0.0  # ball and supports are elastic
     finally:
         sim.close()
+
+
+#: Each shipped plastic scene's PlasticityNet model (``energy`` of its plastic material).
+MODELS = {
+    "sand2d": "sand2d.pt",
+    "snow2d": "snow2d.pt",
+    "metal2d": "metal2d_e7.pt",
+    "sand3d": "sand3d.pt",
+    "snow3d": "snow3d.pt",
+    "metal3d": "metal3d.pt",
+    "sand2d_implicit": "sand2d.pt",
+}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_scene_points_at_its_shipped_model(name):
+    """The plastic material's energy is the shipped model, and its metadata matches."""
+    from pnetsim.nn import load_energy
+
+    scene = load_scene(RUNS / f"{name}.toml")
+    plastic = [m for m, model in scene.materials.items() if model.is_plastic]
+    assert len(plastic) == 1
+    network = scene.energies[plastic[0]].network
+    assert network is not None and network.resolve() == (RUNS.parent / "models" / MODELS[name])
+    load_energy(network, scene.materials[plastic[0]])  # raises ModelContractError otherwise
+
+
+def test_make_run_scene_is_the_sand_column():
+    """runs/sand2d_implicit.toml (make run) is runs/sand2d.toml but for how it is integrated."""
+    a = tomllib.loads((RUNS / "sand2d.toml").read_text())
+    b = tomllib.loads((RUNS / "sand2d_implicit.toml").read_text())
+    for key in ("integrator", "time", "title"):
+        a.pop(key), b.pop(key)
+    assert a == b
+    scene = load_scene(RUNS / "sand2d_implicit.toml")
+    assert scene.integrator.type == "implicit" and scene.integrator.dt == 1e-3
