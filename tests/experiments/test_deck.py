@@ -1,0 +1,102 @@
+"""runs/experiments/deck.py: scene overrides, the run plan and the table/IoU bookkeeping,
+on a tiny sand column (serial, in-process)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def deck():
+    spec = importlib.util.spec_from_file_location("deck", ROOT / "runs/experiments/deck.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["deck"] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop("deck", None)
+
+
+def _tiny_sand() -> dict:
+    data = tomllib.loads((ROOT / "runs/sand2d.toml").read_text())
+    h = 1.0 / 64
+    data["domain"] = {"size": [0.5, 0.25], "dx": h, "wall_cells": 3}
+    data["bodies"] = [
+        {"shape": "box", "material": "sand", "lower": [0.2, 3 * h], "upper": [0.3, 9 * h]}
+    ]
+    return data
+
+
+def test_toml_round_trip(deck):
+    data = _tiny_sand()
+    data["materials"]["sand"]["energy"] = '/a/b "c".pt'
+    data["flag"] = True
+    assert tomllib.loads(deck.to_toml(data)) == data
+
+
+def test_case_scene_overrides(deck):
+    base = _tiny_sand()
+    d = deck.case_scene(base, integrator="implicit", dt=1e-3, end=0.5, interval=0.1,
+                        energy={"sand": "elastic"})  # fmt: skip
+    assert d["integrator"]["type"] == "implicit" and d["integrator"]["dt"] == 1e-3
+    assert d["time"]["end"] == 0.5 and d["output"]["interval"] == 0.1
+    assert d["materials"]["sand"]["energy"] == "elastic"
+    assert "energy" not in base["materials"]["sand"]  # the base is not modified
+
+
+def test_plan(deck):
+    entry = deck.DECK["sand2d"]
+    runs = deck.plan("sand2d", entry, ("trained", "elastic"), stable_dt=1e-4)
+    names = [r["run"] for r in runs]
+    assert names == ["explicit_1e-05", "explicit_1e-05_fine", "explicit_cfl",
+                     "implicit_trained_1e-05", "implicit_trained_1e-03",
+                     "implicit_elastic_1e-05", "implicit_elastic_1e-03"]  # fmt: skip
+    by = {r["run"]: r for r in runs}
+    assert by["implicit_trained_1e-03"]["energy"]["sand"].endswith("models/sand2d.pt")
+    assert by["implicit_elastic_1e-05"]["energy"] == {"sand": "elastic"}
+    assert by["implicit_elastic_1e-05"]["end"] == entry.fine_end
+    assert by["explicit_cfl"]["dt"] == 1e-4
+    stiff = deck.Entry("runs/metal2d_stiff.toml", {"metal": "models/metal2d.pt"}, truth_dt=None)
+    runs = deck.plan("stiff", stiff, ("elastic",), stable_dt=4e-7)
+    assert [r["run"] for r in runs][:2] == ["explicit_4e-07", "explicit_4e-07_fine"]
+    assert "explicit_cfl" not in [r["run"] for r in runs]
+
+
+def test_runs_and_bookkeeping(deck, tmp_path):
+    """Every run of a tiny deck, then the rows: IoU against the window's truth, ratios."""
+    base = _tiny_sand()
+    entry = deck.Entry("runs/sand2d.toml", {"sand": "models/sand2d.pt"}, end=2e-3,
+                       interval=1e-3, fine_end=6e-5, fine_interval=3e-5)  # fmt: skip
+    runs = deck.plan("tiny", entry, ("trained", "elastic"), stable_dt=4e-4)
+    records = {s["run"]: deck.run_case(s, tmp_path / s["run"], base, ROOT / "runs") for s in runs}
+    assert records["implicit_trained_1e-03"]["steps"] == 2
+    assert records["explicit_1e-05_fine"]["steps"] == 6
+    rows = deck.measure(records, tmp_path, frame=0.02)
+    by = {r["run"]: r for r in rows}
+    assert by["explicit_1e-05"]["iou_final"] == 1.0
+    assert by["explicit_1e-05"]["vs_explicit"] == pytest.approx(1.0)
+    for name in ("implicit_trained_1e-05", "implicit_elastic_1e-05"):
+        assert len(by[name]["iou"]) == 3  # t = 0, 3e-5, 6e-5 against the fine truth
+        assert by[name]["fixed_point_per_step"] >= 1.0
+    r = by["implicit_elastic_1e-03"]
+    assert len(r["iou"]) == 3 and 0.5 < r["iou_min"] <= 1.0
+    truth = records["explicit_1e-05"]
+    expected = (truth["wall_s"] / truth["sim_time"]) / (
+        records["implicit_elastic_1e-03"]["wall_s"] / records["implicit_elastic_1e-03"]["sim_time"]
+    )
+    assert r["vs_explicit"] == pytest.approx(expected)
+    assert r["s_per_frame"] == pytest.approx(r["wall_s"] / r["t_end"] * 0.02)
+    assert math.isnan(by["explicit_cfl"]["fixed_point_per_step"])
+    text = deck.table(rows)
+    assert text.count("\n") == len(rows) + 1 and "implicit_trained_1e-03" in text
+    deck.plot_iou("tiny", rows, tmp_path / "iou.png")
+    large = [(n, tmp_path / n) for n in by if by[n]["window"] == "large"]
+    deck.plot_frames("tiny", large, [1e-3, 2e-3], tmp_path / "frames.png", "large", 5e-4)
+    assert (tmp_path / "iou.png").stat().st_size > 0 and (tmp_path / "frames.png").exists()
