@@ -184,7 +184,7 @@ class IntegratorConfig:
     """``error``: refuse a Δt above the limit; ``substep``: split each step into stable substeps."""
     gravity: tuple[float, ...] = ()
     """Gravitational acceleration, m/s²."""
-    tolerance: float = 1e-3
+    tolerance: float = 1e-2
     """Implicit: relative velocity tolerance of the Newton solve and of the F₀ fixed-point
     loop. A solve or loop has converged when no nodal velocity changes by more than
     ``tolerance · U`` in an iteration, U = max(max_i |v_i^n + Δt g|, |g| Δt) (m/s)."""
@@ -429,7 +429,7 @@ def scene_from_dict(data: dict[str, Any], source: str = "", base_dir: Path | Non
         cfl=it.number("cfl", 0.4, positive=True),
         on_cfl_violation=it.string("on_cfl_violation", "error", ("error", "substep")),  # type: ignore[arg-type]
         gravity=it.vector("gravity", dim, [0.0] * (dim - 1) + [-9.81]),
-        tolerance=it.number("tolerance", 1e-3, positive=True),
+        tolerance=it.number("tolerance", 1e-2, positive=True),
         max_fixed_point_iterations=it.integer("max_fixed_point_iterations", 50, minimum=1),
         max_cutbacks=it.integer("max_cutbacks", 4, minimum=0),
         anderson_depth=it.integer("anderson_depth", 5, minimum=0),

@@ -1,0 +1,99 @@
+"""How tight must the implicit step's velocity criterion be? Implicit runs at several
+``[integrator] tolerance`` values against the explicit ground truth.
+
+For each tolerance the scene runs implicitly at ``--dt`` up to ``--end`` (NN = ψ unless
+``--energy scene``), then ``pnetsim compare`` measures the grid-mass IoU over time against
+the ground truth and the particle positions against the tightest tolerance's run (Δx units).
+Printed: F₀ iterations per step, wall seconds, IoU mean / min / final against the ground
+truth, mean / max position difference to the tightest run. The ground truth is an explicit
+run of the same scene at its own Δt (``--reference DIR``; made here if DIR has none).
+
+    .venv/bin/python runs/validation/implicit_tolerance.py --scene runs/sand2d.toml \\
+        --reference out/tolerance/sand2d/explicit --end 0.3 --tolerances 1e-2,3e-3,1e-3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import tomllib
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+
+def _run(data: dict, path: Path, out: Path) -> tuple[float, dict]:
+    from mpi4py import MPI
+
+    from pnetsim.config import scene_from_dict
+    from pnetsim.simulation import Simulation
+
+    scene = scene_from_dict(data, source=path.read_text(), base_dir=path.parent)
+    sim = Simulation(scene, out, MPI.COMM_WORLD, progress="none", force=True)
+    start = time.perf_counter()
+    sim.run()
+    wall = time.perf_counter() - start
+    stats = dict(getattr(sim.integrator, "stats", {}))
+    sim.close()
+    return wall, stats
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", type=Path, default=Path("runs/sand2d.toml"))
+    ap.add_argument("--reference", type=Path, help="explicit ground-truth run directory")
+    ap.add_argument("--out", type=Path, default=Path("out/tolerance"))
+    ap.add_argument("--end", type=float, default=0.3, help="simulated seconds")
+    ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
+    ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
+    ap.add_argument("--energy", choices=("elastic", "scene"), default="elastic")
+    args = ap.parse_args()
+    import numpy as np
+
+    from pnetsim.analysis.compare import compare_runs
+
+    base = tomllib.loads(args.scene.read_text())
+    base.setdefault("time", {})["end"] = args.end
+    name = args.scene.stem
+    ref = args.reference or args.out / name / "explicit"
+    if not (ref / "particles.h5").exists():
+        data = {**base, "integrator": {**base["integrator"], "type": "explicit"}}
+        wall, _ = _run(data, args.scene, ref)
+        print(f"ground truth: explicit, dt = {data['integrator']['dt']:g} s, {wall:.1f} s wall")
+    tols = sorted((float(t) for t in args.tolerances.split(",")), reverse=True)
+    runs = []
+    for tol in tols:
+        data = {k: v for k, v in base.items()}
+        data["integrator"] = {**base["integrator"], "type": "implicit", "dt": args.dt,
+                              "tolerance": tol}  # fmt: skip
+        if args.energy == "elastic":
+            data["materials"] = {
+                m: {k: v for k, v in t.items() if k not in ("energy", "mu_s")}
+                for m, t in base["materials"].items()
+            }
+        out = args.out / name / f"implicit_tol_{tol:g}"
+        wall, stats = _run(data, args.scene, out)
+        runs.append((tol, out, wall, stats))
+    dx = base["domain"]["dx"]
+    tight = runs[-1][1]
+    print(
+        f"{name}: implicit dt = {args.dt:g} s to t = {args.end:g} s, energy {args.energy}; "
+        f"IoU against {ref}; positions against tolerance {runs[-1][0]:g}"
+    )
+    print(f"{'tolerance':>10}{'F0/step':>9}{'wall s':>9}{'IoU mean':>10}{'IoU min':>9}"
+          f"{'IoU final':>10}{'dx mean':>9}{'dx max':>8}")  # fmt: skip
+    for tol, out, wall, stats in runs:
+        c = compare_runs(ref, out)
+        p = compare_runs(tight, out).position_error
+        steps = max(stats.get("steps", 0), 1)
+        print(
+            f"{tol:>10g}{stats.get('fixed_point', 0) / steps:>9.1f}{wall:>9.1f}"
+            f"{c.iou.mean():>10.3f}{c.iou.min():>9.3f}{c.iou[-1]:>10.3f}"
+            f"{np.nanmean(p[:, 0]) / dx:>9.3f}{np.nanmax(p[:, 1]) / dx:>8.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
