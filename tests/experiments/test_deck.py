@@ -3,6 +3,7 @@ on a tiny sand column (serial, in-process)."""
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import math
 import sys
@@ -43,12 +44,13 @@ def test_toml_round_trip(deck):
 
 def test_case_scene_overrides(deck):
     base = _tiny_sand()
+    before = copy.deepcopy(base)
     d = deck.case_scene(base, integrator="implicit", dt=1e-3, end=0.5, interval=0.1,
                         energy={"sand": "elastic"})  # fmt: skip
     assert d["integrator"]["type"] == "implicit" and d["integrator"]["dt"] == 1e-3
     assert d["time"]["end"] == 0.5 and d["output"]["interval"] == 0.1
     assert d["materials"]["sand"]["energy"] == "elastic"
-    assert "energy" not in base["materials"]["sand"]  # the base is not modified
+    assert base == before  # the base is not modified
 
 
 def test_plan(deck):
