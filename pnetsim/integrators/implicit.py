@@ -211,6 +211,7 @@ class ImplicitIntegrator(ParticleGridStages):
             if vec is not None:
                 vec.destroy()
         self.snes.reset()
+        self._robust_ksp.reset()  # it keeps the old-size operators from its last retry
         self._X = self.system.create_vec()
         self._G = self.system.create_vec()
         self.snes.setFunction(self.potential.gradient, self._G)

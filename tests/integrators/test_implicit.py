@@ -148,6 +148,38 @@ def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
     sand.destroy()
 
 
+def test_the_robust_retry_survives_an_active_set_change():
+    """The robust KSP keeps its operators between retries: a resized system must not break it
+    (PETSc: "Cannot change local size of Amat after use")."""
+    from petsc4py import PETSc
+
+    data = _drop(dt=5e-3)
+    data["bodies"] = [  # a disc crossing cells: the number of active nodes changes
+        {"shape": "sphere", "material": "m", "center": [0.5, 0.3], "radius": 0.08,
+         "velocity": [0.7, -2.0]}
+    ]  # fmt: skip
+    scene, imp = build(data, comm=MPI.COMM_SELF)
+    solve = imp._snes_solve
+    state = {"fail": True}
+
+    def failing_once() -> int:  # every first solve of a minimization reports a linear failure
+        if state["fail"]:
+            state["fail"] = False
+            return PETSc.SNES.ConvergedReason.DIVERGED_LINEAR_SOLVE
+        state["fail"] = True
+        return solve()
+
+    imp._snes_solve = failing_once
+    sizes = set()
+    for _ in range(6):
+        imp.step(scene.integrator.dt)
+        sizes.add(imp.system.n_nodes)
+    assert imp.stats["robust_solves"] == 6 and len(sizes) >= 2
+    robust = imp._robust_ksp
+    assert (robust.getType(), robust.getPC().getType()) == ("cg", "gamg")  # kept by the reset
+    imp.destroy()
+
+
 def test_newton_converges_quadratically_with_the_exact_hessian():
     from petsc4py import PETSc
 
