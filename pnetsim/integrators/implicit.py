@@ -381,6 +381,11 @@ class ImplicitIntegrator(ParticleGridStages):
         try:
             with log.stage(log.SOLVE):
                 self._solve(dt)
+        except PETSc.Error as exc:  # a PETSc failure, not a convergence one: no retry
+            raise SimulationError(
+                f"step {self.step_index + 1}: PETSc failed inside the implicit solve at "
+                f"dt = {dt:g} s ({exc}); rerun with -snes_view or -ksp_view for its settings"
+            ) from exc
         except StepFailure as failure:
             if depth >= self.settings.max_cutbacks:
                 raise SimulationError(

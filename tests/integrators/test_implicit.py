@@ -180,6 +180,22 @@ def test_the_robust_retry_survives_an_active_set_change():
     imp.destroy()
 
 
+def test_a_petsc_error_in_the_solve_stops_naming_the_step():
+    from petsc4py import PETSc
+
+    scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    imp.step(scene.integrator.dt)
+
+    def broken() -> int:
+        raise PETSc.Error(60)  # PETSC_ERR_ARG_SIZ, as a resized operator would raise
+
+    imp._snes_solve = broken
+    with pytest.raises(SimulationError, match=r"step 2: PETSc failed inside the implicit solve"):
+        imp.step(scene.integrator.dt)
+    assert imp.step_index == 1
+    imp.destroy()
+
+
 def test_newton_converges_quadratically_with_the_exact_hessian():
     from petsc4py import PETSc
 
