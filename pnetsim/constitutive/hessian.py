@@ -195,9 +195,9 @@ def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
     eigenvalues (first derivatives only) are Hencky's with (μ', λ'); the log-space tangent
     adds ``2μ(k − β) e eᵀ/s²`` to theirs, i.e. ``Aᵢⱼ += 2μ(k − β) eᵢeⱼ/(s² sᵢsⱼ)`` signed.
     """
-    l0 = math.log(max(abs(sig[0]), smin))
-    l1 = math.log(max(abs(sig[1]), smin))
-    l2 = math.log(max(abs(sig[2]), smin)) if d == 3 else 0.0
+    _, l0, i0, g0 = _hencky_axis(sig, 0, d, smin)
+    _, l1, i1, g1 = _hencky_axis(sig, 1, d, smin)
+    _, l2, i2, g2 = _hencky_axis(sig, 2, d, smin)  # inert in 2D: l2 = 0, i2 = 0
     m = (l0 + l1 + l2) / d
     e = (l0 - m, l1 - m, l2 - m if d == 3 else 0.0)
     s = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
@@ -207,13 +207,8 @@ def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
     beta = (radius + k * (s - radius)) / s
     _hencky_principal(sig, d, mu * beta, lam + 2.0 * mu * (1.0 - beta) / d, smin, A, ls, la)
     w = 2.0 * mu * (k - beta) / (s * s)
-    # fᵢ = eᵢ ∂lᵢ/∂σᵢ (0 on a clamped axis, where lᵢ is constant).
-    f0 = e[0] * math.copysign(1.0, sig[0]) / abs(sig[0]) if abs(sig[0]) > smin else 0.0
-    f1 = e[1] * math.copysign(1.0, sig[1]) / abs(sig[1]) if abs(sig[1]) > smin else 0.0
-    f2 = 0.0
-    if d == 3 and abs(sig[2]) > smin:
-        f2 = e[2] * math.copysign(1.0, sig[2]) / abs(sig[2])
-    f = (f0, f1, f2)
+    # fᵢ = eᵢ ∂lᵢ/∂σᵢ = eᵢ sgn σᵢ / |σᵢ| (0 on a clamped axis, where lᵢ is constant).
+    f = (e[0] * g0 * i0, e[1] * g1 * i1, e[2] * g2 * i2)
     for i in range(d):
         for j in range(d):
             A[i, j] += w * f[i] * f[j]
@@ -378,21 +373,29 @@ def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, s
 
 
 @njit(cache=True)
+def _scratch():
+    """Per-call work arrays of the batch kernels: U, V, A, W (3×3), σ, λₛ, λₐ (3), M, T (9×9)."""
+    return (
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.zeros(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty((9, 9)),
+        np.empty((9, 9)),
+    )
+
+
+@njit(cache=True)
 def energy_hessian_batch(F, out, code, mu, lam, smin, jmin, project):
     """out[q] ← ∂²ψ/∂F² (``(N, d², d²)``) of model ``code`` at F[q], PSD-projected if ``project``.
 
     ``smin``/``jmin`` are elasticity.SIGMA_MIN/J_MIN. Scratch is allocated once per call, not
     per particle.
     """
-    U = np.empty((3, 3))
-    V = np.empty((3, 3))
-    A = np.empty((3, 3))
-    W = np.empty((3, 3))
-    sig = np.zeros(3)
-    ls = np.empty(3)
-    la = np.empty(3)
-    M = np.empty((9, 9))
-    T = np.empty((9, 9))
+    U, V, A, W, sig, ls, la, M, T = _scratch()
     if F.shape[1] == 2:
         for q in range(F.shape[0]):
             _hessian_row(
@@ -410,15 +413,7 @@ def radial_return_hessian_batch(F, radius, k, out, mu, lam, smin, project):
     """out[q] ← ∂²W/∂F² of von Mises's condensed energy (``_radial_return_principal``) with
     yield radius ``radius[q]`` (log strain) and hardening ratio ``k``, PSD-projected if
     ``project``. Scratch is allocated once per call."""
-    U = np.empty((3, 3))
-    V = np.empty((3, 3))
-    A = np.empty((3, 3))
-    W = np.empty((3, 3))
-    sig = np.zeros(3)
-    ls = np.empty(3)
-    la = np.empty(3)
-    M = np.empty((9, 9))
-    T = np.empty((9, 9))
+    U, V, A, W, sig, ls, la, M, T = _scratch()
     d = F.shape[1]
     for q in range(F.shape[0]):
         if d == 2:

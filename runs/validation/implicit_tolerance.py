@@ -65,7 +65,7 @@ def main() -> None:
     tols = sorted((float(t) for t in args.tolerances.split(",")), reverse=True)
     runs = []
     for tol in tols:
-        data = {k: v for k, v in base.items()}
+        data = dict(base)
         data["integrator"] = {**base["integrator"], "type": "implicit", "dt": args.dt,
                               "tolerance": tol}  # fmt: skip
         if args.energy == "elastic":
