@@ -164,6 +164,21 @@ def pair_pattern(node_slot, shape_xyz):
 
 
 @nb.njit(cache=True)
+def coo_indices(slot_global, pi, pj, d, rows, cols):
+    """Global row and column of every COO entry, in ``coo_values``' order (pair-major, then
+    γ, δ): ``rows[k] = slot_global[pi]·d + γ``, ``cols[k] = slot_global[pj]·d + δ``."""
+    k = 0
+    for p in range(pi.shape[0]):
+        ri = slot_global[pi[p]] * d
+        cj = slot_global[pj[p]] * d
+        for g in range(d):
+            for h in range(d):
+                rows[k] = ri + g
+                cols[k] = cj + h
+                k += 1
+
+
+@nb.njit(cache=True)
 def coo_values(blocks, pi, po, pj, center, fixed, mass, owned, out):
     """COO values of H in pattern order (pair-major, then γ, δ).
 
