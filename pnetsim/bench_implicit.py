@@ -15,8 +15,10 @@ the cutbacks (steps that failed and were retried), the growth of peak memory per
 once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wall-time
 split by stage; ``mat``: how often the active set changed and the matrix and its pattern
 were rebuilt in the timed steps. Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
-resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup) and
-``metal2d`` (``runs/metal2d.toml``, E = 1e7, at Δt = 1e-3).
+resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
+``sand3d_coarse``/``sand3d_fine`` (Δx × 2 and × ½: memory against particle count,
+``bench/implicit_memory.py``), ``snow3d``, ``metal3d`` and ``metal2d`` (``runs/metal2d.toml``,
+E = 1e7, at Δt = 1e-3). The JSON record also has the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
 plastic material's energy (``condensed``: von Mises materials get their exact one-step
@@ -48,6 +50,10 @@ SCENES = {
     "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
     "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
     "sand3d": ("runs/sand3d.toml", 1e-3, 5, 20, 1.0),
+    "sand3d_coarse": ("runs/sand3d.toml", 1e-3, 5, 20, 2.0),
+    "sand3d_fine": ("runs/sand3d.toml", 1e-3, 2, 5, 0.5),
+    "snow3d": ("runs/snow3d.toml", 1e-3, 5, 20, 1.0),
+    "metal3d": ("runs/metal3d.toml", 1e-3, 5, 20, 1.0),
 }
 DEFAULT_CASES = ("sand2d", "snow2d", "metal2d_stiff")
 
@@ -177,6 +183,7 @@ def _worker(
     stages = {k: comm.allreduce(v, op=MPI.MAX) / n_implicit for k, v in log.WALL.items()}
     grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0  # KiB on Linux
     memory = comm.allreduce(1024.0 * grown, op=MPI.SUM) / n_total
+    peak = comm.allreduce(1024.0 * resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.SUM)
     if comm.rank == 0:
         newton = max(s["newton"], 1)
         print(
@@ -202,6 +209,7 @@ def _worker(
                     "stages": stages,
                     "failure": failure,
                     "bytes_per_particle": memory,
+                    "peak_rss_bytes": peak,
                 }
             )
         )

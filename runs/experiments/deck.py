@@ -1,10 +1,12 @@
 #!/usr/bin/env python
-"""The deck's 2D experiments (docs/method.md §7) against the explicit ground truth.
+"""The deck's experiments (docs/method.md §7) against the explicit ground truth, 2D and 3D.
 
     .venv/bin/python runs/experiments/deck.py --scene sand2d
     .venv/bin/python runs/experiments/deck.py --scene sand2d,snow2d,metal2d --jobs 2 \\
         --figures runs/experiments
     .venv/bin/python runs/experiments/deck.py --scene sand2d --end-time 1.0 --fine-end-time 0.01
+    .venv/bin/python runs/experiments/deck.py --scene sand3d,snow3d,metal3d --energies elastic \\
+        --ranks 2 --figures runs/experiments
 
 For each scene of ``DECK`` it runs, each as its own process (``--ranks`` MPI ranks,
 ``--jobs`` at a time):
@@ -25,6 +27,13 @@ Newton and KSP iterations per step and the median F₀ contraction factor (veloc
 one F₀ iteration over the previous one's). It writes one IoU-over-time plot per scene
 (``SCENE_iou.png``) and the runs' frames side by side (``SCENE_frames.png``: the large-Δt
 window; ``SCENE_frames_fine.png``: the short window), coloured by speed.
+
+The 3D entries (``sand3d``, ``snow3d``, ``metal3d``) take the explicit run at its CFL limit
+as the reference (a Δt = 1e-5 ground truth would take hours here) and have no short window;
+their frames are drawn from the side (x against z) and each run's last frame is also rendered
+in 3D as ``pnetsim render`` draws it (``SCENE_RUN.png``). ``--energies`` also accepts
+``condensed`` (von Mises's exact one-step potential), run where every plastic material of the
+scene is von Mises.
 
 Our 2-core machine forces short windows (the defaults in ``DECK``); ``--end-time`` and
 ``--fine-end-time`` set them for a bigger machine (the scene files' ``[time] end`` is the full
@@ -68,12 +77,14 @@ class Entry:
     ``trained`` energy. ``end``/``interval``: the large-Δt window and its frame spacing;
     ``fine_end``/``fine_interval``: the short window of the Δt = ``fine_dt`` implicit runs.
     ``truth_dt``: the explicit ground truth's Δt (None: the explicit CFL limit).
+    ``fine_dt``: None skips the short window (the 3D scenes, where 1e-5 s steps cost too much
+    here).
     """
 
     scene: str
     models: dict[str, str]
     large_dt: float = 1e-3
-    fine_dt: float = 1e-5
+    fine_dt: float | None = 1e-5
     truth_dt: float | None = 1e-5
     end: float = 0.1
     fine_end: float = 1e-3
@@ -107,8 +118,37 @@ DECK: dict[str, Entry] = {
         fine_end=5e-4,
         fine_interval=5e-5,
     ),
+    # 3D: the explicit run at its CFL limit is the reference (a 1e-5 s ground truth would take
+    # hours here), no short window; frames also rendered in 3D (SCENE_RUN.png).
+    "sand3d": Entry(
+        "runs/sand3d.toml",
+        {"sand": "models/sand3d.pt"},
+        truth_dt=None,
+        fine_dt=None,
+        end=0.3,
+        interval=0.02,
+    ),
+    "snow3d": Entry(
+        "runs/snow3d.toml",
+        {"snow": "models/snow3d.pt"},
+        truth_dt=None,
+        fine_dt=None,
+        end=0.1,
+        interval=0.01,
+    ),
+    "metal3d": Entry(
+        "runs/metal3d.toml",
+        {"metal": "models/metal3d.pt"},
+        truth_dt=None,
+        fine_dt=None,
+        end=0.05,
+        interval=0.005,
+    ),
 }
-ENERGIES = ("trained", "elastic")
+#: ``condensed`` (von Mises only: its exact one-step potential, no F₀ loop) runs only where
+#: every plastic material of the entry is von Mises; it is not in the default selection.
+ENERGIES = ("trained", "elastic", "condensed")
+DEFAULT_ENERGIES = ("trained", "elastic")
 
 
 def _rel(path: Path) -> str:
@@ -200,15 +240,22 @@ def plan(name: str, entry: Entry, energies: tuple[str, ...], stable_dt: float) -
             }
         )
 
+    fine = entry.fine_dt is not None
     add(f"explicit_{truth_dt:.0e}", "truth", "large", "explicit", truth_dt)
-    add(f"explicit_{truth_dt:.0e}_fine", "truth", "fine", "explicit", truth_dt)
+    if fine:
+        add(f"explicit_{truth_dt:.0e}_fine", "truth", "fine", "explicit", truth_dt)
     if entry.truth_dt is not None:
         add("explicit_cfl", "explicit_cfl", "large", "explicit", stable_dt)
     plastic = list(entry.models)
+    materials = tomllib.loads((ROOT / entry.scene).read_text())["materials"]
+    von_mises = all(materials[m].get("plasticity") == "von_mises" for m in plastic)
     for e in energies:
+        if e == "condensed" and not von_mises:
+            continue
         model = {m: str(ROOT / p) for m, p in entry.models.items()} if e == "trained" else None
-        energy = model or dict.fromkeys(plastic, "elastic")
-        add(f"implicit_{e}_{entry.fine_dt:.0e}", e, "fine", "implicit", entry.fine_dt, energy)
+        energy = model or dict.fromkeys(plastic, e)
+        if fine:
+            add(f"implicit_{e}_{entry.fine_dt:.0e}", e, "fine", "implicit", entry.fine_dt, energy)
         add(f"implicit_{e}_{entry.large_dt:.0e}", e, "large", "implicit", entry.large_dt, energy)
     return runs
 
@@ -450,9 +497,10 @@ def plot_iou(name: str, rows: list[dict], path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(10.0, 3.6), dpi=90, layout="constrained")
+    windows = [w for w in ("large", "fine") if any(r["window"] == w for r in rows)]
+    fig = Figure(figsize=(5.0 * len(windows), 3.6), dpi=90, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = dict(zip(("large", "fine"), fig.subplots(1, 2), strict=True))
+    axes = dict(zip(windows, fig.subplots(1, len(windows), squeeze=False)[0], strict=True))
     for r in rows:
         if r["kind"] == "truth" or not r["times"]:
             continue
@@ -478,7 +526,8 @@ def plot_frames(
     tol: float = 0.0,
 ) -> Path:
     """Particles of each run (columns) at each time (rows), coloured by speed, one scale; each
-    run's frame nearest to the time, if within ``tol`` (its time is in the panel's title)."""
+    run's frame nearest to the time, if within ``tol`` (its time is in the panel's title).
+    3D runs are seen from the side: x against the last (vertical) axis."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -496,6 +545,8 @@ def plot_frames(
                 row.append((label, run.frame(run.frames[k][0], fields=("x", "v"))))
         panels.append(row)
     frames = [f for row in panels for _, f in row if f is not None]
+    for f in frames:  # (horizontal, vertical) coordinates; 3D: a side view
+        f["x"] = f["x"][:, [0, f["x"].shape[1] - 1]]
     xs = np.concatenate([f["x"] for f in frames])
     speeds = np.concatenate([np.linalg.norm(f["v"], axis=1) for f in frames])
     lo, hi = xs.min(axis=0), xs.max(axis=0)
@@ -537,6 +588,19 @@ def plot_frames(
     return path
 
 
+def render_3d(name: str, runs: list[tuple[str, Path]], where: Path) -> list[str]:
+    """Each 3D run's last frame as ``pnetsim render`` draws it: ``SCENE_RUN.png``."""
+    from pnetsim.analysis.render import render_run
+
+    written = []
+    for label, path in runs:
+        (png,) = render_run(path, path / "render", frames="last", size_px=640)
+        target = where / f"{name}_{label}.png"
+        target.write_bytes(png.read_bytes())
+        written.append(target.name)
+    return written
+
+
 # ----------------------------------------------------------------------------- driver
 def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
     from pnetsim.config import load_scene
@@ -555,7 +619,7 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
         entry.fine_dt,
         entry.truth_dt,
         args.end_time or entry.end,
-        args.fine_end_time or entry.fine_end,
+        (args.fine_end_time or entry.fine_end) if entry.fine_dt is not None else entry.fine_end,
         entry.interval,
         entry.fine_interval,
     )
@@ -596,9 +660,10 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
         )
         return spec["run"], record
 
+    short = f"short window [0, {entry.fine_end:g}] s" if entry.fine_dt else "no short window"
     print(
-        f"{name}: {len(specs)} runs, large-Δt window [0, {entry.end:g}] s, short window "
-        f"[0, {entry.fine_end:g}] s; logs in {_rel(logs)}",
+        f"{name}: {len(specs)} runs, large-Δt window [0, {entry.end:g}] s, {short}; "
+        f"logs in {_rel(logs)}",
         flush=True,
     )
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
@@ -612,8 +677,13 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
         f"{name} ({entry.scene}; {records[truth_large['run']]['particles']} particles; "
         f"{args.ranks} rank(s) per run, {args.jobs} run(s) at a time): ground truth "
         f"{truth_large['run']}; explicit CFL limit {stable_dt:.3g} s; large-Δt window "
-        f"[0, {entry.end:g}] s, short window (Δt = {entry.fine_dt:g} implicit runs) "
-        f"[0, {entry.fine_end:g}] s; frame = {frame:g} s simulated; "
+        f"[0, {entry.end:g}] s, "
+        + (
+            f"short window (Δt = {entry.fine_dt:g} implicit runs) [0, {entry.fine_end:g}] s"
+            if entry.fine_dt
+            else "no short window"
+        )
+        + f"; frame = {frame:g} s simulated; "
         f"trained = {', '.join(entry.models.values())}"
     )
     md = head + "\n\n" + table(rows) + "\n"
@@ -636,10 +706,15 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
         h = entry.interval  # the rows: a third, two thirds and all of the window, on frames
         times = [round(f * entry.end / h) * h for f in (1 / 3, 2 / 3, 1)]
         plot_frames(name, large, times, where / f"{name}_frames.png", "large-Δt window", h / 2)
-        plot_frames(name, fine, [entry.fine_end], where / f"{name}_frames_fine.png",
-                    "short window", entry.fine_interval / 2)  # fmt: skip
+        written = [f"{name}_iou.png", f"{name}_frames.png"]
+        if fine:
+            plot_frames(name, fine, [entry.fine_end], where / f"{name}_frames_fine.png",
+                        "short window", entry.fine_interval / 2)  # fmt: skip
+            written.append(f"{name}_frames_fine.png")
+        if base["domain"].get("size") and len(base["domain"]["size"]) == 3:
+            written += render_3d(name, large, where)
     where = ", ".join(_rel(w) for w in [out, *figs])
-    print(f"figures: {name}_iou.png, {name}_frames.png, {name}_frames_fine.png in {where}")
+    print(f"figures: {', '.join(dict.fromkeys(written))} in {where}")
     return rows
 
 
@@ -650,7 +725,11 @@ def _args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--fine-end-time", type=float, help="short window of the Δt = 1e-5 runs, s (per scene)"
     )
-    ap.add_argument("--energies", default=",".join(ENERGIES), help="trained,elastic")
+    ap.add_argument(
+        "--energies",
+        default=",".join(DEFAULT_ENERGIES),
+        help="comma-separated, of trained,elastic,condensed (von Mises scenes only)",
+    )
     ap.add_argument("--ranks", type=int, default=1, help="MPI ranks per run")
     ap.add_argument("--jobs", type=int, default=1, help="runs at a time")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "experiments")

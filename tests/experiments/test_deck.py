@@ -71,6 +71,21 @@ def test_plan(deck):
     assert "explicit_cfl" not in [r["run"] for r in runs]
 
 
+def test_plan_3d_has_no_short_window(deck):
+    """The 3D entries: the explicit run at the CFL limit is the reference, no Δt = 1e-5 runs."""
+    for name in ("sand3d", "snow3d", "metal3d"):
+        entry = deck.DECK[name]
+        runs = deck.plan(name, entry, ("trained", "elastic"), stable_dt=2e-4)
+        assert [r["run"] for r in runs] == [
+            "explicit_2e-04",
+            "implicit_trained_1e-03",
+            "implicit_elastic_1e-03",
+        ]
+        assert {r["window"] for r in runs} == {"large"}
+        assert (ROOT / entry.scene).exists()
+        assert all((ROOT / m).exists() for m in entry.models.values())
+
+
 def test_runs_and_bookkeeping(deck, tmp_path):
     """Every run of a tiny deck, then the rows: IoU against the window's truth, ratios."""
     base = _tiny_sand()
@@ -102,3 +117,41 @@ def test_runs_and_bookkeeping(deck, tmp_path):
     large = [(n, tmp_path / n) for n in by if by[n]["window"] == "large"]
     deck.plot_frames("tiny", large, [1e-3, 2e-3], tmp_path / "frames.png", "large", 5e-4)
     assert (tmp_path / "iou.png").stat().st_size > 0 and (tmp_path / "frames.png").exists()
+
+
+def test_tiny_3d_deck_figures(deck, tmp_path):
+    """A tiny 3D deck: one window only, the side-view frames, the IoU plot, the 3D renders."""
+    data = tomllib.loads((ROOT / "runs/sand3d.toml").read_text())
+    h = 1.0 / 32
+    data["domain"] = {"size": [0.375, 0.375, 0.375], "dx": h, "wall_cells": 3}
+    data["particles"]["per_cell"] = 1
+    data["bodies"] = [
+        {
+            "shape": "box",
+            "material": "sand",
+            "lower": [0.15, 0.15, 3 * h],
+            "upper": [0.225, 0.225, 6 * h],
+        }
+    ]
+    entry = deck.Entry("runs/sand3d.toml", {"sand": "models/sand3d.pt"}, truth_dt=None,
+                       fine_dt=None, end=2e-3, interval=1e-3)  # fmt: skip
+    runs = deck.plan("tiny3d", entry, ("elastic",), stable_dt=5e-4)
+    records = {s["run"]: deck.run_case(s, tmp_path / s["run"], data, ROOT / "runs") for s in runs}
+    rows = deck.measure(records, tmp_path, frame=0.02)
+    assert [r["run"] for r in rows] == ["explicit_5e-04", "implicit_elastic_1e-03"]
+    assert 0.5 < rows[1]["iou_min"] <= 1.0 and len(rows[1]["iou"]) == 3
+    deck.plot_iou("tiny3d", rows, tmp_path / "iou.png")
+    large = [(r["run"], tmp_path / r["run"]) for r in rows]
+    deck.plot_frames("tiny3d", large, [2e-3], tmp_path / "frames.png", "large", 5e-4)
+    written = deck.render_3d("tiny3d", large, tmp_path)
+    assert written == ["tiny3d_explicit_5e-04.png", "tiny3d_implicit_elastic_1e-03.png"]
+    for name in ("iou.png", "frames.png", *written):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_plan_condensed_only_for_von_mises(deck):
+    metal = deck.plan("metal3d", deck.DECK["metal3d"], ("elastic", "condensed"), stable_dt=4e-5)
+    assert [r["run"] for r in metal][-1] == "implicit_condensed_1e-03"
+    assert metal[-1]["energy"] == {"metal": "condensed"}
+    sand = deck.plan("sand3d", deck.DECK["sand3d"], ("elastic", "condensed"), stable_dt=4e-4)
+    assert "implicit_condensed_1e-03" not in [r["run"] for r in sand]
