@@ -294,6 +294,7 @@ def run_case(spec: dict, out_dir: Path, base: dict, base_dir: Path) -> dict:
     text = to_toml(data)
     scene = scene_from_dict(data, source=text, base_dir=base_dir)
     comm = MPI.COMM_WORLD
+    code = code_version()  # now: the modules were imported from this tree at start-up
     sim = Simulation(scene, out_dir, comm, progress="log", force=True)
     failure = None
     output0 = log.WALL[log.OUTPUT]
@@ -320,7 +321,7 @@ def run_case(spec: dict, out_dir: Path, base: dict, base_dir: Path) -> dict:
         "stats": stats,
         "contraction": contraction,
         "failure": failure,
-        "code": code_version(),
+        "code": code,
     }
     try:
         sim.close()
