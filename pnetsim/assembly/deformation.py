@@ -10,67 +10,150 @@ grid forces (the internal-force part of ∇E):
     f_i = Δt Σ_q V⁰_q P_q (F^n_q)ᵀ ∇w_iq    (= Σ_q V⁰_q ∂Ψ(F_q(v))/∂v_i).
 
 Grid arrays are ghosted local blocks flattened to ``(nodes, d)`` with the block's global
-origin and ``block_strides``; every particle's stencil lies inside the block.
+origin and ``block_strides``; every particle's stencil lies inside the block. One compiled
+kernel per dimension, with the weights in registers (``assembly.stencil`` gives the same
+nodes and gradients through scratch arrays, for the Hessian).
 """
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
-from pnetsim.assembly.stencil import particle_stencil
+
+@nb.njit(cache=True, inline="always")
+def _axis(xq, inv_dx):
+    """(base node, w0, w1, w2, dw0, dw1, dw2) of one coordinate (``bspline.axis_weights``)."""
+    f = xq * inv_dx
+    base = math.floor(f - 0.5)
+    r = f - base
+    a = 1.5 - r
+    b = r - 1.0
+    c = r - 0.5
+    return base, 0.5 * a * a, 0.75 - b * b, 0.5 * c * c, -a * inv_dx, -2.0 * b * inv_dx, c * inv_dx
 
 
 @nb.njit(cache=True)
-def gather_deformation(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
-    """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle."""
-    d = x.shape[1]
-    W = np.empty((3, 3))
-    DW = np.empty((3, 3))
-    idx = np.empty(27, np.int64)
-    grad = np.empty((27, 3))
-    loc = np.empty((27, 3), np.int64)
+def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
+    sy = strides[1]
+    for q in range(x.shape[0]):
+        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
+        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
+        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
+        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
+        flat0 = (bx - origin[0]) + (by - origin[1]) * sy
+        g00 = g01 = g10 = g11 = 0.0
+        for j in range(3):
+            row = flat0 + j * sy
+            for i in range(3):
+                n = row + i
+                gx = dwx[i] * wy[j]
+                gy = wx[i] * dwy[j]
+                u0, u1 = grid_v[n, 0], grid_v[n, 1]
+                g00 += u0 * gx
+                g01 += u0 * gy
+                g10 += u1 * gx
+                g11 += u1 * gy
+        for b in range(2):
+            f0, f1 = Fn[q, 0, b], Fn[q, 1, b]
+            F[q, 0, b] = f0 + dt * (g00 * f0 + g01 * f1)
+            F[q, 1, b] = f1 + dt * (g10 * f0 + g11 * f1)
+
+
+@nb.njit(cache=True)
+def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
+    sy, sz = strides[1], strides[2]
     G = np.empty((3, 3))
     for q in range(x.shape[0]):
-        nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
-        for a in range(d):
-            for b in range(d):
-                G[a, b] = 0.0
-        for n in range(nn):
-            for a in range(d):
-                u = grid_v[idx[n], a]
-                for b in range(d):
-                    G[a, b] += u * grad[n, b]
-        for a in range(d):
-            for b in range(d):
-                acc = Fn[q, a, b]
-                for c in range(d):
-                    acc += dt * G[a, c] * Fn[q, c, b]
-                F[q, a, b] = acc
+        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
+        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
+        bz, wz0, wz1, wz2, dz0, dz1, dz2 = _axis(x[q, 2], inv_dx)
+        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
+        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
+        wz, dwz = (wz0, wz1, wz2), (dz0, dz1, dz2)
+        flat0 = (bx - origin[0]) + (by - origin[1]) * sy + (bz - origin[2]) * sz
+        G[:] = 0.0
+        for k in range(3):
+            for j in range(3):
+                row = flat0 + k * sz + j * sy
+                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
+                for i in range(3):
+                    n = row + i
+                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
+                    for a in range(3):
+                        u = grid_v[n, a]
+                        G[a, 0] += u * gx
+                        G[a, 1] += u * gy
+                        G[a, 2] += u * gz
+        for a in range(3):
+            for b in range(3):
+                F[q, a, b] = Fn[q, a, b] + dt * (
+                    G[a, 0] * Fn[q, 0, b] + G[a, 1] * Fn[q, 1, b] + G[a, 2] * Fn[q, 2, b]
+                )
+
+
+def gather_deformation(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
+    """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle."""
+    kernel = _gather_2d if x.shape[1] == 2 else _gather_3d
+    kernel(grid_v, inv_dx, origin, strides, dt, x, Fn, F)
 
 
 @nb.njit(cache=True)
-def scatter_stress(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
-    """grid_f[i] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``grid_f``)."""
-    d = x.shape[1]
-    W = np.empty((3, 3))
-    DW = np.empty((3, 3))
-    idx = np.empty(27, np.int64)
-    grad = np.empty((27, 3))
-    loc = np.empty((27, 3), np.int64)
+def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
+    sy = strides[1]
+    for q in range(x.shape[0]):
+        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
+        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
+        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
+        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
+        flat0 = (bx - origin[0]) + (by - origin[1]) * sy
+        s = dt * vol0[q]
+        a00 = s * (P[q, 0, 0] * Fn[q, 0, 0] + P[q, 0, 1] * Fn[q, 0, 1])
+        a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1])
+        a10 = s * (P[q, 1, 0] * Fn[q, 0, 0] + P[q, 1, 1] * Fn[q, 0, 1])
+        a11 = s * (P[q, 1, 0] * Fn[q, 1, 0] + P[q, 1, 1] * Fn[q, 1, 1])
+        for j in range(3):
+            row = flat0 + j * sy
+            for i in range(3):
+                n = row + i
+                gx = dwx[i] * wy[j]
+                gy = wx[i] * dwy[j]
+                grid_f[n, 0] += a00 * gx + a01 * gy
+                grid_f[n, 1] += a10 * gx + a11 * gy
+
+
+@nb.njit(cache=True)
+def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
+    sy, sz = strides[1], strides[2]
     A = np.empty((3, 3))
     for q in range(x.shape[0]):
-        nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
+        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
+        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
+        bz, wz0, wz1, wz2, dz0, dz1, dz2 = _axis(x[q, 2], inv_dx)
+        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
+        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
+        wz, dwz = (wz0, wz1, wz2), (dz0, dz1, dz2)
+        flat0 = (bx - origin[0]) + (by - origin[1]) * sy + (bz - origin[2]) * sz
         s = dt * vol0[q]
-        for a in range(d):
-            for b in range(d):
-                acc = 0.0
-                for c in range(d):
-                    acc += P[q, a, c] * Fn[q, b, c]
-                A[a, b] = s * acc
-        for n in range(nn):
-            for a in range(d):
-                acc = 0.0
-                for b in range(d):
-                    acc += A[a, b] * grad[n, b]
-                grid_f[idx[n], a] += acc
+        for a in range(3):
+            for b in range(3):
+                A[a, b] = s * (
+                    P[q, a, 0] * Fn[q, b, 0] + P[q, a, 1] * Fn[q, b, 1] + P[q, a, 2] * Fn[q, b, 2]
+                )
+        for k in range(3):
+            for j in range(3):
+                row = flat0 + k * sz + j * sy
+                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
+                for i in range(3):
+                    n = row + i
+                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
+                    for a in range(3):
+                        grid_f[n, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
+
+
+def scatter_stress(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
+    """grid_f[i] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``grid_f``)."""
+    kernel = _scatter_2d if x.shape[1] == 2 else _scatter_3d
+    kernel(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f)
