@@ -6,37 +6,67 @@
 #      snow2d (energy = "elastic");
 #   2. quasi-Newton as in HOT (L-BFGS, history 8, initial Hessian one GAMG V-cycle);
 #   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d;
-#   4. keeping the Hessian and GAMG for a whole step where the F0 loop runs.
-# Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case; default 6)
+#   4. keeping the Hessian and GAMG for a whole step where the F0 loop runs;
+#   5. the linear solve's work per Newton step: smoother iterations and CG tolerance;
+#   6. the active set's dilation (-pnetsim_active_dilation) on the moving 3D bodies.
+# Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case, default 6;
+#        SECTIONS="5 6" to run only those sections)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-6}
+SECTIONS=${SECTIONS:-1 2 3 4 5 6}
+want() { [[ " $SECTIONS " == *" $1 "* ]]; }
 run() {
   local title=$1
   shift
   echo "### $title"
   .venv/bin/pnetsim bench implicit --steps "$STEPS" "$@" | grep -v '^$'
 }
-for opts in "-mg_levels_ksp_type chebyshev -mg_levels_pc_type jacobi" "" "-ksp_rtol 1e-2" \
-  "-ksp_rtol 1e-2 -pc_gamg_agg_nsmooths 0" "-ksp_rtol 1e-2 -pc_gamg_reuse_interpolation"; do
+if want 1; then
+  for opts in "-mg_levels_ksp_type chebyshev -mg_levels_pc_type jacobi" "" "-ksp_rtol 1e-2" \
+    "-ksp_rtol 1e-2 -pc_gamg_agg_nsmooths 0" "-ksp_rtol 1e-2 -pc_gamg_reuse_interpolation"; do
+    # shellcheck disable=SC2086
+    run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
+    # shellcheck disable=SC2086
+    run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
+  done
+fi
+if want 2; then
+  QN="-snes_type qn -snes_qn_type lbfgs -snes_qn_m 8 -snes_qn_scale_type jacobian -ksp_type preonly"
   # shellcheck disable=SC2086
-  run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
+  run "HOT-style L-BFGS: $QN" --cases metal2d --energy condensed $QN
   # shellcheck disable=SC2086
-  run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
-done
-QN="-snes_type qn -snes_qn_type lbfgs -snes_qn_m 8 -snes_qn_scale_type jacobian -ksp_type preonly"
-# shellcheck disable=SC2086
-run "HOT-style L-BFGS: $QN" --cases metal2d --energy condensed $QN
-# shellcheck disable=SC2086
-run "HOT-style L-BFGS, F0 loop around full solves: $QN" --cases sand2d,snow2d --energy elastic \
-  --set nesting=solve $QN
-for f in 1 0.25 0.0625; do
-  run "mu_s = $f mu" --cases sand2d,snow2d --energy elastic --set "mu_s=$f"
-done
+  run "HOT-style L-BFGS, F0 loop around full solves: $QN" --cases sand2d,snow2d --energy elastic \
+    --set nesting=solve $QN
+fi
+if want 3; then
+  for f in 1 0.25 0.0625; do
+    run "mu_s = $f mu" --cases sand2d,snow2d --energy elastic --set "mu_s=$f"
+  done
+fi
 # 4. The Hessian and GAMG kept for the whole step while the F0 loop runs (now the default there).
-for opts in "-pnetsim_jacobian_per_step false" "-pnetsim_jacobian_per_step true"; do
-  # shellcheck disable=SC2086
-  run "options: $opts" --cases sand2d,snow2d --energy elastic $opts
-  # shellcheck disable=SC2086
-  run "options: $opts" --cases metal2d --energy elastic $opts
-done
+if want 4; then
+  for opts in "-pnetsim_jacobian_per_step false" "-pnetsim_jacobian_per_step true"; do
+    # shellcheck disable=SC2086
+    run "options: $opts" --cases sand2d,snow2d --energy elastic $opts
+    # shellcheck disable=SC2086
+    run "options: $opts" --cases metal2d --energy elastic $opts
+  done
+fi
+# 5. Work per Newton step: one smoothing iteration per level instead of two, looser CG.
+if want 5; then
+  for opts in "" "-mg_levels_ksp_max_it 1" "-ksp_rtol 5e-2" "-ksp_rtol 1e-1" \
+    "-ksp_rtol 1e-1 -mg_levels_ksp_max_it 1"; do
+    # shellcheck disable=SC2086
+    run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
+    # shellcheck disable=SC2086
+    run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
+  done
+fi
+# 6. The active set dilated past the nodes with mass (fewer pattern rebuilds, more unknowns).
+if want 6; then
+  for k in 0 1 2; do
+    run "options: -pnetsim_active_dilation $k" --cases snow3d,metal3d --energy elastic \
+      -pnetsim_active_dilation "$k"
+  done
+fi
