@@ -165,22 +165,33 @@ def pair_pattern(node_slot, shape_xyz):
 
 @nb.njit(cache=True)
 def coo_indices(slot_global, pi, pj, d, rows, cols):
-    """Global row and column of every COO entry, in ``coo_values``' order (pair-major, then
-    γ, δ): ``rows[k] = slot_global[pi]·d + γ``, ``cols[k] = slot_global[pj]·d + δ``."""
+    """Global row and column of every COO entry, in ``coo_values``' order: per run of pairs
+    with the same ``slot_i`` (``pair_pattern`` emits them together, ``slot_j`` ascending), γ,
+    then the run's pairs, then δ: ``rows = slot_global[pi]·d + γ``, ``cols = slot_global[pj]·d
+    + δ``. Rows come out sorted, and columns within a row wherever the slots of a block are
+    numbered in global order (serial runs, owned nodes): PETSc's COO preallocation then
+    sorts almost nothing (3.7x faster than pair-major order on a 3D pattern)."""
     k = 0
-    for p in range(pi.shape[0]):
-        ri = slot_global[pi[p]] * d
-        cj = slot_global[pj[p]] * d
+    start = 0
+    n = pi.shape[0]
+    while start < n:
+        end = start
+        while end < n and pi[end] == pi[start]:
+            end += 1
+        ri = slot_global[pi[start]] * d
         for g in range(d):
-            for h in range(d):
-                rows[k] = ri + g
-                cols[k] = cj + h
-                k += 1
+            for p in range(start, end):
+                cj = slot_global[pj[p]] * d
+                for h in range(d):
+                    rows[k] = ri + g
+                    cols[k] = cj + h
+                    k += 1
+        start = end
 
 
 @nb.njit(cache=True)
 def coo_values(blocks, pi, po, pj, center, fixed, mass, owned, out):
-    """COO values of H in pattern order (pair-major, then γ, δ).
+    """COO values of H in ``coo_indices``' order.
 
     Constrained components (``fixed[slot, c]``: Dirichlet walls, active separating walls)
     get identity rows and columns, so H stays SPD with the layout unchanged; the mass
@@ -188,15 +199,23 @@ def coo_values(blocks, pi, po, pj, center, fixed, mass, owned, out):
     """
     d = blocks.shape[2]
     k = 0
-    for p in range(pi.shape[0]):
-        i, o, j = pi[p], po[p], pj[p]
-        diag = o == center and owned[i]
+    start = 0
+    n = pi.shape[0]
+    while start < n:
+        end = start
+        while end < n and pi[end] == pi[start]:
+            end += 1
+        i = pi[start]
         for g in range(d):
-            for h in range(d):
-                v = blocks[i, o, g, h]
-                if fixed[i, g] or fixed[j, h]:
-                    v = 0.0
-                if diag and g == h:
-                    v = 1.0 if fixed[i, g] else v + mass[i]
-                out[k] = v
-                k += 1
+            for p in range(start, end):
+                o, j = po[p], pj[p]
+                diag = o == center and owned[i]
+                for h in range(d):
+                    v = blocks[i, o, g, h]
+                    if fixed[i, g] or fixed[j, h]:
+                        v = 0.0
+                    if diag and g == h:
+                        v = 1.0 if fixed[i, g] else v + mass[i]
+                    out[k] = v
+                    k += 1
+        start = end
