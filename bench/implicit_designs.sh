@@ -7,14 +7,13 @@
 #   2. quasi-Newton as in HOT (L-BFGS, history 8, initial Hessian one GAMG V-cycle);
 #   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d;
 #   4. keeping the Hessian and GAMG for a whole step where the F0 loop runs;
-#   5. the linear solve's work per Newton step: smoother iterations and CG tolerance;
-#   6. the active set's dilation (-pnetsim_active_dilation) on the moving 3D bodies.
+#   5. the linear solve's work per Newton step: smoother iterations and CG tolerance.
 # Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case, default 6;
-#        SECTIONS="5 6" to run only those sections)
+#        SECTIONS="4 5" to run only those sections)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-6}
-SECTIONS=${SECTIONS:-1 2 3 4 5 6}
+SECTIONS=${SECTIONS:-1 2 3 4 5}
 want() { [[ " $SECTIONS " == *" $1 "* ]]; }
 run() {
   local title=$1
@@ -61,12 +60,5 @@ if want 5; then
     run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
     # shellcheck disable=SC2086
     run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
-  done
-fi
-# 6. The active set dilated past the nodes with mass (fewer pattern rebuilds, more unknowns).
-if want 6; then
-  for k in 0 1 2; do
-    run "options: -pnetsim_active_dilation $k" --cases snow3d,metal3d --energy elastic \
-      -pnetsim_active_dilation "$k"
   done
 fi

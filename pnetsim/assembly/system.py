@@ -1,17 +1,12 @@
-"""The Newton system on the active grid DOFs: every velocity component of every active node.
+"""The Newton system on the active grid DOFs: every velocity component of every node with mass.
 
 Empty nodes of a mostly empty box would be most of the unknowns (and of GAMG's work), so they
-are left out: the unknown vector holds the d components of each *active* node, owned nodes in
-the DMDA's order, numbered contiguously per rank. Constrained components (walls) stay in the
-system as identity rows (``assembly.hessian.coo_values``), so the layout depends on the active
-node set only, and the matrix and its COO pattern are rebuilt only when that set changes.
-
-Building the pattern costs seconds in 3D (a node couples to 5³ nodes: 13 M COO entries for
-the 70 k-particle snowball), and a moving body changes its nodes with mass every step. So the
-active set is the nodes with mass *dilated* by ``dilation`` cells (per axis, within each
-rank's owned block), and it is kept while every node with mass stays inside it. Its massless
-nodes carry nothing (no particle reaches them); the integrator holds their components at 0
-(``massless_dofs``), so they are identity rows with zero residual.
+are left out: the unknown vector holds the d components of each node with ``m_i > 0``, owned
+nodes in the DMDA's order, numbered contiguously per rank. Constrained components (walls) stay
+in the system as identity rows (``assembly.hessian.coo_values``), so the layout depends on the
+active node set only. The matrix and its COO pattern are rebuilt only when that set changes
+(a moving body changes it every step; a rebuild is ~1.5 s for the 13 M entries of the 3D
+snowball: compiled COO indices in row order, which PETSc's preallocation need not sort).
 
 ``to_grid`` and ``from_grid`` move vectors between this layout and the DMDA's. Collective:
 ``update``.
@@ -37,11 +32,8 @@ from pnetsim.grid import Grid
 class ActiveSystem:
     """Numbering of the active DOFs, the matrix on them and its per-node-pair blocks."""
 
-    def __init__(self, grid: Grid, dilation: int = 0) -> None:
-        if dilation < 0:
-            raise ValueError(f"dilation must be >= 0 cells, got {dilation}")
+    def __init__(self, grid: Grid) -> None:
         self.grid = grid
-        self.dilation = int(dilation)
         self.dim = d = grid.dim
         self.comm: MPI.Comm = grid.comm
         self._index = grid.create_global(scalar=True)
@@ -61,8 +53,6 @@ class ActiveSystem:
         mesh = np.meshgrid(*reversed(axes), indexing="ij")  # z, y, x
         self._owned_xyz = np.stack([m.ravel() for m in reversed(mesh)], axis=1)
         self._owned_in_ghost = (self._owned_xyz - self.origin) @ self.strides
-        self._owned_shape = grid.owned.shape_czyx
-        self._active_owned: np.ndarray | None = None
         self.mat: PETSc.Mat | None = None
         self._key: tuple[np.ndarray, np.ndarray] | None = None
         self.rebuilds = 0
@@ -70,48 +60,17 @@ class ActiveSystem:
 
     # --------------------------------------------------------------------------- numbering
     def update(self, mass: PETSc.Vec) -> bool:
-        """Take the masses in ``mass`` (DMDA scalar global vector); when a node with mass lies
-        outside the active set, number a new one (the nodes with mass, dilated) and rebuild the
-        matrix if it changed. Return whether it did. Collective."""
-        m_owned = mass.getArray(readonly=True)
-        has_mass = m_owned > 0.0
-        inside = self._active_owned is not None and bool(np.all(self._active_owned[has_mass]))
-        if self.comm.allreduce(inside, op=MPI.LAND):
-            self._take_masses(mass, m_owned)
-            return False
-        self._active_owned = self._dilate(has_mass)
-        return self._number(mass, m_owned)
-
-    def _dilate(self, has_mass: np.ndarray) -> np.ndarray:
-        """Owned nodes within ``dilation`` cells (per axis) of an owned node with mass."""
-        active = has_mass.reshape(self._owned_shape)
-        for axis in range(active.ndim):
-            grown = active.copy()
-            n = active.shape[axis]
-            for k in range(1, min(self.dilation, n - 1) + 1):
-                lo = [slice(None)] * active.ndim
-                hi = [slice(None)] * active.ndim
-                lo[axis], hi[axis] = slice(0, n - k), slice(k, n)
-                grown[tuple(lo)] |= active[tuple(hi)]
-                grown[tuple(hi)] |= active[tuple(lo)]
-            active = grown
-        return active.ravel()
-
-    def _take_masses(self, mass: PETSc.Vec, m_owned: np.ndarray) -> None:
-        """Masses of the active nodes (owned, and per slot with the ghosts)."""
-        self.node_mass = m_owned[self.owned_nodes].copy()
-        self.dof_mass = np.repeat(self.node_mass, self.dim)  # M's diagonal, active layout
-        self.massless_dofs = self.dof_mass == 0.0
-        self.grid.scalar_da.globalToLocal(mass, self._mass_local)
-        self.slot_mass = self._mass_local.getArray(readonly=True)[self._slot_flat].copy()
-
-    def _number(self, mass: PETSc.Vec, m_owned: np.ndarray) -> bool:
+        """Number the nodes with mass in ``mass`` (DMDA scalar global vector); rebuild the
+        matrix if the set changed. Return whether it did. Collective."""
         d = self.dim
-        self.owned_nodes = np.flatnonzero(self._active_owned)
+        m_owned = mass.getArray(readonly=True)
+        self.owned_nodes = np.flatnonzero(m_owned > 0.0)
         n_local = self.owned_nodes.shape[0]
         start = self.comm.exscan(n_local) or 0
         self.n_nodes = self.comm.allreduce(n_local, op=MPI.SUM)
         self.n_local = n_local
+        self.node_mass = m_owned[self.owned_nodes].copy()
+        self.dof_mass = np.repeat(self.node_mass, d)  # M's diagonal in the active layout
         index = self._index.getArray()
         index[:] = -1.0
         index[self.owned_nodes] = start + np.arange(n_local)
@@ -120,8 +79,8 @@ class ActiveSystem:
         active = ghost_index >= 0
         self.node_slot = np.where(active, np.cumsum(active) - 1, -1).astype(np.int64)
         self.slot_global = ghost_index[active]
-        self._slot_flat = np.flatnonzero(active)
-        self._take_masses(mass, m_owned)
+        self.grid.scalar_da.globalToLocal(mass, self._mass_local)
+        self.slot_mass = self._mass_local.getArray(readonly=True)[active].copy()
         self.slot_owned = np.zeros(self.slot_global.shape[0], bool)
         self.slot_owned[self.node_slot[self._owned_in_ghost[self.owned_nodes]]] = True
         changed = (

@@ -63,10 +63,6 @@ MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 #: (measured: sand2d K 212 → 142, metal2d with NN = ψ 397 → 305, snow2d unchanged), off
 #: otherwise, where it would turn Newton into a chord method.
 LAG_OPTION = "pnetsim_jacobian_per_step"
-#: Cells by which the active node set extends past the nodes with mass, so that a moving body
-#: keeps its matrix pattern for several steps (``assembly.system``); an integer ≥ 0.
-DILATION_OPTION = "pnetsim_active_dilation"
-DILATION_DEFAULT = 0
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -165,10 +161,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self.relaxed = any(e.relaxed for e in self.energies)
         self._anderson = Anderson(self.settings.anderson_depth, grid.comm)
         self._one_newton = False
-        dilation = PETSc.Options().getInt(DILATION_OPTION, DILATION_DEFAULT)
-        if dilation < 0:
-            raise SceneError(f"-{DILATION_OPTION}", f"must be an integer >= 0, got {dilation}")
-        self.system = ActiveSystem(grid, dilation)
+        self.system = ActiveSystem(grid)
         self.potential = IncrementalPotential(grid, self.system, self.energies)
         owned_shape = grid.owned.shape_czyx
         self._wall_fixed, self._wall_sign = wall_constraints(walls, owned_shape, grid.dim)
@@ -295,15 +288,12 @@ class ImplicitIntegrator(ParticleGridStages):
         n = sys.n_local * d
         mom = np.empty(n)
         sys.from_grid(self._mom, mom)
-        massless = sys.massless_dofs  # active but empty (dilation): held at 0
-        v_star = np.divide(mom, sys.dof_mass, out=np.zeros(n), where=~massless)
-        v_star += np.tile(dt * self.gravity, sys.n_local)
-        v_star[massless] = 0.0
+        v_star = mom / sys.dof_mass + np.tile(dt * self.gravity, sys.n_local)
         scale = max(_global_max_abs(v_star, self.grid.comm), np.linalg.norm(self.gravity) * dt)
         self._vtol = self.settings.tolerance * max(scale, 1e-12)
         self._sign = self._wall_sign[sys.owned_nodes].ravel()
-        self._always_held = self._wall_fixed[sys.owned_nodes].ravel() | massless
-        self._held = self._always_held | (self._sign * v_star > 0)
+        self._wall_held = self._wall_fixed[sys.owned_nodes].ravel()
+        self._held = self._wall_held | (self._sign * v_star > 0)
         x = self._X.getArray()
         x[:] = v_star
         x[self._held] = 0.0
@@ -318,7 +308,7 @@ class ImplicitIntegrator(ParticleGridStages):
         x, s = self._X.getArray(), self._sign
         separating = s != 0
         enter = separating & ~self._held & (s * x > self._vtol)
-        leave = separating & self._held & ~self._always_held & (s * r > 0.0)
+        leave = separating & self._held & ~self._wall_held & (s * r > 0.0)
         changed = bool(enter.any() or leave.any())
         if self.grid.comm.allreduce(changed, op=MPI.LOR):
             self._held = (self._held | enter) & ~leave

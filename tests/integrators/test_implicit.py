@@ -371,52 +371,6 @@ def test_one_and_two_ranks_agree_to_the_solver_tolerance():
     par.destroy()
 
 
-@pytest.mark.mpi
-def test_a_dilated_active_set_keeps_the_pattern_and_the_solution():
-    """A disc thrown onto a separating floor: with the active set dilated by 2 cells the
-    matrix is rebuilt less often, its massless nodes stay at rest, and the particles end
-    where they do without dilation (to the solver tolerance), at any rank count."""
-    from petsc4py import PETSc
-
-    comm = MPI.COMM_WORLD
-    data = _drop(dt=5e-3, tolerance=1e-9)
-    data["bodies"] = [
-        {"shape": "sphere", "material": "m", "center": [0.5, 0.3], "radius": 0.08,
-         "velocity": [0.7, -2.0]}
-    ]  # fmt: skip
-    runs = {}
-    for dilation in (0, 2):
-        opts = PETSc.Options()
-        opts.setValue("pnetsim_active_dilation", str(dilation))
-        try:
-            scene, imp = build(data, comm=comm)
-        finally:
-            opts.delValue("pnetsim_active_dilation")
-        for _ in range(8):
-            imp.step(scene.integrator.dt)
-            x = imp._X.getArray(readonly=True)
-            held = imp.system.massless_dofs
-            assert_all_ranks(np.all(x[held] == 0.0), "massless active nodes stay at rest")
-        runs[dilation] = (gather_by_id(imp.particles, comm), imp.system.rebuilds)
-        imp.destroy()
-    (a, rebuilds0), (b, rebuilds2) = runs[0], runs[2]
-    assert_all_ranks(rebuilds2 < rebuilds0, f"rebuilds {rebuilds2} vs {rebuilds0}")
-    err = np.abs(a["x"] - b["x"]).max()
-    assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
-
-
-def test_a_negative_dilation_is_refused():
-    from petsc4py import PETSc
-
-    opts = PETSc.Options()
-    opts.setValue("pnetsim_active_dilation", "-1")
-    try:
-        with pytest.raises(SceneError, match="pnetsim_active_dilation"):
-            build(_drop(), comm=MPI.COMM_SELF)
-    finally:
-        opts.delValue("pnetsim_active_dilation")
-
-
 def test_a_body_resting_on_a_separating_floor_stays_and_one_moving_away_leaves():
     data = scene_dict(
         2,
