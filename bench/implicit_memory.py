@@ -4,8 +4,8 @@
     .venv/bin/python bench/implicit_memory.py [--ranks 1] [--steps 1] [--energy elastic]
 
 Runs the ``pnetsim bench implicit`` worker on the 3D sand column at three resolutions
-(``sand3d_coarse``, ``sand3d``, ``sand3d_fine``: Δx × 2, × 1, × ½, so 8× more particles per
-step) and prints each run's peak resident set summed over ranks — the explicit warm-up, the
+(``sand3d``, ``sand3d_medium``, ``sand3d_fine``: Δx × 1, × 0.8, × ½, so about 2× and 8× the
+particles) and prints each run's peak resident set summed over ranks — the explicit warm-up, the
 implicit solver (particle arrays, per-particle Hessian blocks, the matrix and GAMG's
 hierarchy, numba's and PETSc's own memory) — and the growth from one resolution to the next
 per added particle. The last growth, which no fixed cost (interpreter, libraries, compiled
@@ -21,7 +21,7 @@ import sys
 
 from pnetsim.bench_implicit import _launch
 
-CASES = ("sand3d_coarse", "sand3d", "sand3d_fine")
+CASES = ("sand3d", "sand3d_medium", "sand3d_fine")
 TARGET_PARTICLES = 2_000_000
 MACHINE_GIB = 24.0
 

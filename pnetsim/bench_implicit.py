@@ -16,7 +16,7 @@ once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wal
 split by stage; ``mat``: how often the active set changed and the matrix and its pattern
 were rebuilt in the timed steps. Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
 resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
-``sand3d_coarse``/``sand3d_fine`` (Δx × 2 and × ½: memory against particle count,
+``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½: memory against particle count,
 ``bench/implicit_memory.py``), ``snow3d``, ``metal3d`` and ``metal2d`` (``runs/metal2d.toml``,
 E = 1e7, at Δt = 1e-3). The JSON record also has the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
@@ -50,7 +50,7 @@ SCENES = {
     "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
     "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
     "sand3d": ("runs/sand3d.toml", 1e-3, 5, 20, 1.0),
-    "sand3d_coarse": ("runs/sand3d.toml", 1e-3, 5, 20, 2.0),
+    "sand3d_medium": ("runs/sand3d.toml", 1e-3, 2, 5, 0.8),
     "sand3d_fine": ("runs/sand3d.toml", 1e-3, 2, 5, 0.5),
     "snow3d": ("runs/snow3d.toml", 1e-3, 5, 20, 1.0),
     "metal3d": ("runs/metal3d.toml", 1e-3, 5, 20, 1.0),
@@ -60,7 +60,7 @@ DEFAULT_CASES = ("sand2d", "snow2d", "metal2d_stiff")
 
 def _load(path: Path, dt: float, dx_factor: float):
     """The scene at the implicit Δt, on a grid ``dx_factor`` times coarser (bodies kept clear
-    of the thicker wall layer)."""
+    of a thicker wall layer; a body resting on the floor stays on it)."""
     import tomllib
 
     from pnetsim.config import scene_from_dict
@@ -69,10 +69,14 @@ def _load(path: Path, dt: float, dx_factor: float):
     data["integrator"].update(type="implicit", dt=dt)
     if dx_factor != 1.0:
         dom = data["domain"]
+        old_floor = dom.get("wall_cells", 3) * dom["dx"]
         dom["dx"] *= dx_factor
         floor = dom.get("wall_cells", 3) * dom["dx"]
         for body in data["bodies"]:
-            if "lower" in body and body["lower"][-1] < floor:
+            if "lower" not in body:
+                continue
+            if abs(body["lower"][-1] - old_floor) < 1e-12 or body["lower"][-1] < floor:
+                # a body resting on the floor keeps resting on the new floor
                 body["upper"][-1] += floor - body["lower"][-1]
                 body["lower"][-1] = floor
     return scene_from_dict(data, source=path.read_text(), base_dir=path.parent)
