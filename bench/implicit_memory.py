@@ -121,9 +121,9 @@ def stages(case: str) -> int:
         ActiveSystem._build_matrix = build
     mark("first step (GAMG set up, solved)")
     system = integ.system
-    entries = system.pi.shape[0] * grid.dim * grid.dim
+    entries = system.n_pairs * grid.dim * grid.dim
     print(
-        f"{case}: {n} particles, {system.n_nodes} active nodes, {system.pi.shape[0]} node "
+        f"{case}: {n} particles, {system.n_nodes} active nodes, {system.n_pairs} node "
         f"pairs, {entries} matrix entries; resident set after each stage:"
     )
     print(f"{'stage':<34}{'current MB':>11}{'peak MB':>9}{'kB/particle':>13}")

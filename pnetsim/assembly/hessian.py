@@ -3,13 +3,18 @@
     H_{iγ, jδ} = M_i δ_ij δ_γδ + Δt² Σ_q V⁰_q Σ_{βε} A^q_{γβ, δε} b_{iqβ} b_{jqε},
     b_iq = (F^n_q)ᵀ ∇w_iq,   A^q = ∂²Ψ/∂F² (row-major: index a·d + b), SPD-projected.
 
-Two nodes couple when they are at most 2 apart per axis (quadratic B-splines), so the Hessian
-is stored as one d×d block per (node, offset) with 5^d offsets: memory O(active nodes), never
-O(particles × 3^{2d}) (a 3D particle couples 81×81 DOFs). Offsets are numbered
-``o = Σ_a (Δ_a + 2) 5^a`` (x fastest); ``o = (5^d − 1)/2`` is the diagonal block.
+Two nodes couple when they are at most 2 apart per axis (quadratic B-splines), so particles
+accumulate straight into the matrix's COO value array, one d×d block per coupled node pair:
+memory O(active nodes · 5^d), never O(particles × 3^{2d}) (a 3D particle couples 81×81 DOFs).
+Offsets are numbered ``o = Σ_a (Δ_a + 2) 5^a`` (x fastest); ``o = (5^d − 1)/2`` is the
+diagonal block.
 
 Nodes are addressed by *slot*: the position of an active node among the active nodes of the
-ghosted local block (flat C order). ``node_slot[flat]`` is −1 for inactive nodes.
+ghosted local block (flat C order). ``node_slot[flat]`` is −1 for inactive nodes. The pairs
+of slot i are ``run_start[i] ≤ p < run_start[i + 1]`` (``pair_pattern`` order: offsets
+ascending), and ``pair_local[i, o]`` is the pair's index in that run (−1: not a pair). The COO
+entries are in row order: per slot, component γ, then the slot's pairs, then δ, so entry
+``(i, l, γ, δ)`` is ``run_start[i]·d² + γ·n_i·d + l·d + δ`` with ``n_i`` the run's length.
 """
 
 from __future__ import annotations
@@ -29,8 +34,8 @@ def center_offset(dim: int) -> int:
 
 
 @nb.njit(cache=True)
-def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, blocks):
-    """``accumulate_blocks`` with d = 2 known to the compiler (its loops unroll)."""
+def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
+    """``accumulate_hessian`` with d = 2 known to the compiler (its loops unroll)."""
     d = 2
     dd = 4
     W = np.empty((3, 3))
@@ -59,23 +64,29 @@ def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, bloc
             slot = node_slot[idx[n]]
             if slot < 0:  # zero weight and gradient: the node carries nothing
                 continue
+            base = start[slot] * dd
+            row = (start[slot + 1] - start[slot]) * d
             for m in range(nn):
                 o = 0
                 p5 = 1
                 for a in range(d):
                     o += (loc[m, a] - loc[n, a] + 2) * p5
                     p5 *= 5
+                lp = local[slot, o]
+                if lp < 0:  # the partner node carries nothing
+                    continue
+                k0 = base + lp * d
                 for g in range(d):
                     for h in range(d):
                         acc = 0.0
                         for e in range(d):
                             acc += T[n, g, h * d + e] * B[m, e]
-                        blocks[slot, o, g, h] += acc
+                        out[k0 + g * row + h] += acc
 
 
 @nb.njit(cache=True)
-def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, blocks):
-    """``accumulate_blocks`` with d = 3 known to the compiler."""
+def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
+    """``accumulate_hessian`` with d = 3 known to the compiler."""
     d = 3
     dd = 9
     W = np.empty((3, 3))
@@ -104,24 +115,31 @@ def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, bloc
             slot = node_slot[idx[n]]
             if slot < 0:  # zero weight and gradient: the node carries nothing
                 continue
+            base = start[slot] * dd
+            row = (start[slot + 1] - start[slot]) * d
             for m in range(nn):
                 o = 0
                 p5 = 1
                 for a in range(d):
                     o += (loc[m, a] - loc[n, a] + 2) * p5
                     p5 *= 5
+                lp = local[slot, o]
+                if lp < 0:  # the partner node carries nothing
+                    continue
+                k0 = base + lp * d
                 for g in range(d):
                     for h in range(d):
                         acc = 0.0
                         for e in range(d):
                             acc += T[n, g, h * d + e] * B[m, e]
-                        blocks[slot, o, g, h] += acc
+                        out[k0 + g * row + h] += acc
 
 
-def accumulate_blocks(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, blocks):
-    """blocks[slot(i), o(i→j)] += Δt² V⁰_q Σ_{βε} Hq[q][γβ, δε] b_iβ b_jε over particles."""
+def accumulate_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
+    """out[entry(i, j, γ, δ)] += Δt² V⁰_q Σ_{βε} Hq[q][γβ, δε] b_iβ b_jε over particles (COO
+    value array in ``coo_indices`` order; ``local``/``start`` from ``pair_runs``)."""
     kernel = _accumulate_2d if x.shape[1] == 2 else _accumulate_3d
-    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, blocks)
+    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out)
 
 
 @nb.njit(cache=True)
@@ -164,58 +182,53 @@ def pair_pattern(node_slot, shape_xyz):
 
 
 @nb.njit(cache=True)
-def coo_indices(slot_global, pi, pj, d, rows, cols):
-    """Global row and column of every COO entry, in ``coo_values``' order: per run of pairs
-    with the same ``slot_i`` (``pair_pattern`` emits them together, ``slot_j`` ascending), γ,
-    then the run's pairs, then δ: ``rows = slot_global[pi]·d + γ``, ``cols = slot_global[pj]·d
-    + δ``. Rows come out sorted, and columns within a row wherever the slots of a block are
-    numbered in global order (serial runs, owned nodes): PETSc's COO preallocation then
-    sorts almost nothing (3.7x faster than pair-major order on a 3D pattern)."""
+def pair_runs(pi, po, n_slots, n_off):
+    """(run_start (n_slots + 1), pair_local (n_slots, n_off) int32) of the pairs ``pi, po``
+    (grouped by slot, as ``pair_pattern`` emits them)."""
+    start = np.zeros(n_slots + 1, np.int64)
+    local = np.full((n_slots, n_off), -1, np.int32)
+    for p in range(pi.shape[0]):
+        start[pi[p] + 1] += 1
+    for i in range(n_slots):
+        start[i + 1] += start[i]
+    for p in range(pi.shape[0]):
+        local[pi[p], po[p]] = p - start[pi[p]]
+    return start, local
+
+
+@nb.njit(cache=True)
+def coo_indices(slot_global, start, pj, d, rows, cols):
+    """Global row and column of every COO entry (row order, see the module doc). Rows come
+    out sorted, and columns within a row wherever the slots of a block are numbered in global
+    order (serial runs, owned nodes): PETSc's COO preallocation then sorts almost nothing
+    (3.7x faster than pair-major order on a 3D pattern)."""
     k = 0
-    start = 0
-    n = pi.shape[0]
-    while start < n:
-        end = start
-        while end < n and pi[end] == pi[start]:
-            end += 1
-        ri = slot_global[pi[start]] * d
+    for i in range(start.shape[0] - 1):
+        ri = slot_global[i] * d
         for g in range(d):
-            for p in range(start, end):
+            for p in range(start[i], start[i + 1]):
                 cj = slot_global[pj[p]] * d
                 for h in range(d):
                     rows[k] = ri + g
                     cols[k] = cj + h
                     k += 1
-        start = end
 
 
 @nb.njit(cache=True)
-def coo_values(blocks, pi, po, pj, center, fixed, mass, owned, out):
-    """COO values of H in ``coo_indices``' order.
-
-    Constrained components (``fixed[slot, c]``: Dirichlet walls, active separating walls)
-    get identity rows and columns, so H stays SPD with the layout unchanged; the mass
-    diagonal is added once, by the rank owning the node.
-    """
-    d = blocks.shape[2]
+def constrain_values(values, start, po, pj, center, fixed, mass, owned, d):
+    """Finish the accumulated COO values in place: H ← M + H with identity rows and columns on
+    constrained components (``fixed[slot, c]``: Dirichlet walls, active separating walls), so
+    H stays SPD with the layout unchanged; the mass diagonal is added once, by the rank
+    owning the node."""
     k = 0
-    start = 0
-    n = pi.shape[0]
-    while start < n:
-        end = start
-        while end < n and pi[end] == pi[start]:
-            end += 1
-        i = pi[start]
+    for i in range(start.shape[0] - 1):
         for g in range(d):
-            for p in range(start, end):
-                o, j = po[p], pj[p]
-                diag = o == center and owned[i]
+            for p in range(start[i], start[i + 1]):
+                j = pj[p]
+                diag = po[p] == center and owned[i]
                 for h in range(d):
-                    v = blocks[i, o, g, h]
                     if fixed[i, g] or fixed[j, h]:
-                        v = 0.0
+                        values[k] = 0.0
                     if diag and g == h:
-                        v = 1.0 if fixed[i, g] else v + mass[i]
-                    out[k] = v
+                        values[k] = 1.0 if fixed[i, g] else values[k] + mass[i]
                     k += 1
-        start = end

@@ -3,10 +3,11 @@
 Empty nodes of a mostly empty box would be most of the unknowns (and of GAMG's work), so they
 are left out: the unknown vector holds the d components of each node with ``m_i > 0``, owned
 nodes in the DMDA's order, numbered contiguously per rank. Constrained components (walls) stay
-in the system as identity rows (``assembly.hessian.coo_values``), so the layout depends on the
-active node set only. The matrix and its COO pattern are rebuilt only when that set changes
-(a moving body changes it every step; a rebuild is ~1.5 s for the 13 M entries of the 3D
-snowball: compiled COO indices in row order, which PETSc's preallocation need not sort).
+in the system as identity rows (``assembly.hessian.constrain_values``), so the layout depends
+on the active node set only. The matrix and its COO pattern are rebuilt only when that set
+changes (a moving body changes it every step; a rebuild is ~1.5 s for the 13 M entries of the
+3D snowball: compiled COO indices in row order, which PETSc's preallocation need not sort).
+The Hessian is accumulated straight into the COO value array ``values``.
 
 ``to_grid`` and ``from_grid`` move vectors between this layout and the DMDA's. Collective:
 ``update``.
@@ -20,17 +21,18 @@ from petsc4py import PETSc
 
 from pnetsim.assembly.hessian import (
     center_offset,
+    constrain_values,
     coo_indices,
-    coo_values,
     n_offsets,
     pair_pattern,
+    pair_runs,
 )
 from pnetsim.assembly.stencil import block_strides
 from pnetsim.grid import Grid
 
 
 class ActiveSystem:
-    """Numbering of the active DOFs, the matrix on them and its per-node-pair blocks."""
+    """Numbering of the active DOFs, the matrix on them and its COO value array."""
 
     def __init__(self, grid: Grid) -> None:
         self.grid = grid
@@ -97,10 +99,14 @@ class ActiveSystem:
 
     def _build_matrix(self, n_local: int, n_global: int) -> None:
         d = self.dim
-        self.pi, self.po, self.pj = pair_pattern(self.node_slot, self._shape_xyz)
-        rows = np.empty(self.pi.shape[0] * d * d, PETSc.IntType)
+        pi, po, pj = pair_pattern(self.node_slot, self._shape_xyz)
+        self.run_start, self.pair_local = pair_runs(pi, po, self.slot_global.shape[0], n_offsets(d))
+        self.po, self.pj = po.astype(np.uint8), pj.astype(np.int32)  # offsets < 5³ < 256
+        del pi, po, pj
+        self.n_pairs = self.pj.shape[0]
+        rows = np.empty(self.n_pairs * d * d, PETSc.IntType)
         cols = np.empty_like(rows)
-        coo_indices(self.slot_global, self.pi, self.pj, d, rows, cols)
+        coo_indices(self.slot_global, self.run_start, self.pj, d, rows, cols)
         if self.mat is not None:
             self.mat.destroy()
         mat = PETSc.Mat().create(comm=self.comm)
@@ -115,8 +121,8 @@ class ActiveSystem:
         nullspace.destroy()
         coords.destroy()
         self.mat = mat
-        self._values = np.empty(rows.shape[0])
-        self.blocks = np.zeros((self.slot_global.shape[0], n_offsets(d), d, d))
+        del rows, cols
+        self.values = np.zeros(self.n_pairs * d * d)
 
     # --------------------------------------------------------------------------- vectors
     def create_vec(self) -> PETSc.Vec:
@@ -148,19 +154,20 @@ class ActiveSystem:
 
     # --------------------------------------------------------------------------- matrix
     def assemble(self, fixed_slots: np.ndarray) -> None:
-        """Matrix ← M + accumulated ``blocks`` with identity rows on ``fixed_slots``."""
-        coo_values(
-            self.blocks,
-            self.pi,
+        """Matrix ← M + the Hessian accumulated into ``values`` (``accumulate_hessian``, after
+        ``values[:] = 0``), with identity rows on ``fixed_slots``."""
+        constrain_values(
+            self.values,
+            self.run_start,
             self.po,
             self.pj,
             self.center,
             fixed_slots,
             self.slot_mass,
             self.slot_owned,
-            self._values,
+            self.dim,
         )
-        self.mat.setValuesCOO(self._values, addv=PETSc.InsertMode.INSERT_VALUES)
+        self.mat.setValuesCOO(self.values, addv=PETSc.InsertMode.INSERT_VALUES)
         self.mat.assemble()
 
     def destroy(self) -> None:
