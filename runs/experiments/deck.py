@@ -422,6 +422,9 @@ def measure(records: dict[str, dict], out: Path, frame: float) -> list[dict]:
         return r["wall_s"] / r["sim_time"] if r["sim_time"] > 0 else math.nan
 
     cfl = next((r for r in records.values() if r["spec"]["kind"] == "explicit_cfl"), None)
+    fine_truth = math.isclose(large_truth["spec"]["dt"], 1e-5)  # what "vs expl 1e-5" means
+    if cfl is None and not fine_truth:  # the 3D entries: the truth runs at the CFL limit
+        cfl = large_truth
     rows = []
     for name, r in records.items():
         spec, s = r["spec"], r["stats"]
@@ -434,7 +437,7 @@ def measure(records: dict[str, dict], out: Path, frame: float) -> list[dict]:
             "t_end": r["sim_time"],
             "wall_s": r["wall_s"],
             "s_per_frame": rate(r) * frame,
-            "vs_explicit": rate(large_truth) / rate(r),
+            "vs_explicit": rate(large_truth) / rate(r) if fine_truth else math.nan,
             "vs_explicit_cfl": rate(cfl) / rate(r) if cfl else math.nan,
             "failure": r["failure"],
         }

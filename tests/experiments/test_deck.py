@@ -140,6 +140,9 @@ def test_tiny_3d_deck_figures(deck, tmp_path):
     rows = deck.measure(records, tmp_path, frame=0.02)
     assert [r["run"] for r in rows] == ["explicit_5e-04", "implicit_elastic_1e-03"]
     assert 0.5 < rows[1]["iou_min"] <= 1.0 and len(rows[1]["iou"]) == 3
+    # the reference runs at the CFL limit: the ratio is against it, not against Δt = 1e-5
+    assert math.isnan(rows[1]["vs_explicit"]) and rows[0]["vs_explicit_cfl"] == pytest.approx(1)
+    assert rows[1]["vs_explicit_cfl"] > 0.0
     deck.plot_iou("tiny3d", rows, tmp_path / "iou.png")
     large = [(r["run"], tmp_path / r["run"]) for r in rows]
     deck.plot_frames("tiny3d", large, [2e-3], tmp_path / "frames.png", "large", 5e-4)
