@@ -11,39 +11,41 @@ grid forces (the internal-force part of ∇E):
 
 Grid arrays are ghosted local blocks flattened to ``(nodes, d)`` with the block's global
 origin and ``block_strides``; every particle's stencil lies inside the block. One compiled
-kernel per dimension, with the weights in registers (``assembly.stencil`` gives the same
-nodes and gradients through scratch arrays, for the Hessian).
+kernel per dimension, its loops over the 3^d nodes unrolled (``assembly.stencil`` gives the
+same nodes and gradients through per-node arrays, for the Hessian).
 """
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
 
+from pnetsim.assembly.bspline import axis_weights
+
 
 @nb.njit(cache=True, inline="always")
-def _axis(xq, inv_dx):
-    """(base node, w0, w1, w2, dw0, dw1, dw2) of one coordinate (``bspline.axis_weights``)."""
-    f = xq * inv_dx
-    base = math.floor(f - 0.5)
-    r = f - base
-    a = 1.5 - r
-    b = r - 1.0
-    c = r - 0.5
-    return base, 0.5 * a * a, 0.75 - b * b, 0.5 * c * c, -a * inv_dx, -2.0 * b * inv_dx, c * inv_dx
+def _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy):
+    """Fill particle ``q``'s per-axis weights; return the flat index of its base node."""
+    bx, _ = axis_weights(x[q, 0], inv_dx, wx, dwx)
+    by, _ = axis_weights(x[q, 1], inv_dx, wy, dwy)
+    return (bx - origin[0]) + (by - origin[1]) * sy
+
+
+@nb.njit(cache=True, inline="always")
+def _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz):
+    """Fill particle ``q``'s per-axis weights; return the flat index of its base node."""
+    bx, _ = axis_weights(x[q, 0], inv_dx, wx, dwx)
+    by, _ = axis_weights(x[q, 1], inv_dx, wy, dwy)
+    bz, _ = axis_weights(x[q, 2], inv_dx, wz, dwz)
+    return (bx - origin[0]) + (by - origin[1]) * sy + (bz - origin[2]) * sz
 
 
 @nb.njit(cache=True)
 def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
     sy = strides[1]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
-        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
-        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
-        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
-        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
-        flat0 = (bx - origin[0]) + (by - origin[1]) * sy
+        flat0 = _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
         g00 = g01 = g10 = g11 = 0.0
         for j in range(3):
             row = flat0 + j * sy
@@ -65,15 +67,11 @@ def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
 @nb.njit(cache=True)
 def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
     sy, sz = strides[1], strides[2]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    wz, dwz = np.empty(3), np.empty(3)
     G = np.empty((3, 3))
     for q in range(x.shape[0]):
-        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
-        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
-        bz, wz0, wz1, wz2, dz0, dz1, dz2 = _axis(x[q, 2], inv_dx)
-        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
-        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
-        wz, dwz = (wz0, wz1, wz2), (dz0, dz1, dz2)
-        flat0 = (bx - origin[0]) + (by - origin[1]) * sy + (bz - origin[2]) * sz
+        flat0 = _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         G[:] = 0.0
         for k in range(3):
             for j in range(3):
@@ -103,12 +101,9 @@ def gather_deformation(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
 @nb.njit(cache=True)
 def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
     sy = strides[1]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
-        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
-        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
-        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
-        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
-        flat0 = (bx - origin[0]) + (by - origin[1]) * sy
+        flat0 = _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
         s = dt * vol0[q]
         a00 = s * (P[q, 0, 0] * Fn[q, 0, 0] + P[q, 0, 1] * Fn[q, 0, 1])
         a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1])
@@ -127,15 +122,11 @@ def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
 @nb.njit(cache=True)
 def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
     sy, sz = strides[1], strides[2]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    wz, dwz = np.empty(3), np.empty(3)
     A = np.empty((3, 3))
     for q in range(x.shape[0]):
-        bx, wx0, wx1, wx2, dx0, dx1, dx2 = _axis(x[q, 0], inv_dx)
-        by, wy0, wy1, wy2, dy0, dy1, dy2 = _axis(x[q, 1], inv_dx)
-        bz, wz0, wz1, wz2, dz0, dz1, dz2 = _axis(x[q, 2], inv_dx)
-        wx, dwx = (wx0, wx1, wx2), (dx0, dx1, dx2)
-        wy, dwy = (wy0, wy1, wy2), (dy0, dy1, dy2)
-        wz, dwz = (wz0, wz1, wz2), (dz0, dz1, dz2)
-        flat0 = (bx - origin[0]) + (by - origin[1]) * sy + (bz - origin[2]) * sz
+        flat0 = _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         s = dt * vol0[q]
         for a in range(3):
             for b in range(3):
