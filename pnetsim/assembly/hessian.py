@@ -38,6 +38,7 @@ def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
     """``accumulate_hessian`` with d = 2 known to the compiler (its loops unroll)."""
     d = 2
     dd = 4
+    n_off = 25
     W = np.empty((3, 3))
     DW = np.empty((3, 3))
     idx = np.empty(27, np.int64)
@@ -45,6 +46,7 @@ def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
     loc = np.empty((27, 3), np.int64)
     B = np.empty((27, 3))
     T = np.empty((27, 3, 9))
+    blk = np.empty((3, 3))
     for q in range(x.shape[0]):
         nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
         s = dt * dt * vol0[q]
@@ -60,28 +62,38 @@ def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
                     for b in range(d):
                         acc += Hq[q, g * d + b, col] * B[n, b]
                     T[n, g, col] = s * acc
+        # Block (n, m) and, by symmetry, block (m, n) = (n, m)ᵀ: each pair computed once.
         for n in range(nn):
-            slot = node_slot[idx[n]]
-            if slot < 0:  # zero weight and gradient: the node carries nothing
-                continue
-            base = start[slot] * dd
-            row = (start[slot + 1] - start[slot]) * d
-            for m in range(nn):
+            sn = node_slot[idx[n]]
+            for m in range(n, nn):
+                sm = node_slot[idx[m]]
+                if sn < 0 and sm < 0:  # zero weight and gradient: nothing to carry
+                    continue
                 o = 0
                 p5 = 1
                 for a in range(d):
                     o += (loc[m, a] - loc[n, a] + 2) * p5
                     p5 *= 5
-                lp = local[slot, o]
-                if lp < 0:  # the partner node carries nothing
-                    continue
-                k0 = base + lp * d
                 for g in range(d):
                     for h in range(d):
                         acc = 0.0
                         for e in range(d):
                             acc += T[n, g, h * d + e] * B[m, e]
-                        out[k0 + g * row + h] += acc
+                        blk[g, h] = acc
+                lp = local[sn, o] if sn >= 0 else -1
+                if lp >= 0:
+                    k0 = start[sn] * dd + lp * d
+                    row = (start[sn + 1] - start[sn]) * d
+                    for g in range(d):
+                        for h in range(d):
+                            out[k0 + g * row + h] += blk[g, h]
+                lp = local[sm, n_off - 1 - o] if sm >= 0 and m != n else -1
+                if lp >= 0:
+                    k0 = start[sm] * dd + lp * d
+                    row = (start[sm + 1] - start[sm]) * d
+                    for g in range(d):
+                        for h in range(d):
+                            out[k0 + g * row + h] += blk[h, g]
 
 
 @nb.njit(cache=True)
@@ -89,6 +101,7 @@ def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
     """``accumulate_hessian`` with d = 3 known to the compiler."""
     d = 3
     dd = 9
+    n_off = 125
     W = np.empty((3, 3))
     DW = np.empty((3, 3))
     idx = np.empty(27, np.int64)
@@ -96,6 +109,7 @@ def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
     loc = np.empty((27, 3), np.int64)
     B = np.empty((27, 3))
     T = np.empty((27, 3, 9))
+    blk = np.empty((3, 3))
     for q in range(x.shape[0]):
         nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
         s = dt * dt * vol0[q]
@@ -111,28 +125,38 @@ def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
                     for b in range(d):
                         acc += Hq[q, g * d + b, col] * B[n, b]
                     T[n, g, col] = s * acc
+        # Block (n, m) and, by symmetry, block (m, n) = (n, m)ᵀ: each pair computed once.
         for n in range(nn):
-            slot = node_slot[idx[n]]
-            if slot < 0:  # zero weight and gradient: the node carries nothing
-                continue
-            base = start[slot] * dd
-            row = (start[slot + 1] - start[slot]) * d
-            for m in range(nn):
+            sn = node_slot[idx[n]]
+            for m in range(n, nn):
+                sm = node_slot[idx[m]]
+                if sn < 0 and sm < 0:  # zero weight and gradient: nothing to carry
+                    continue
                 o = 0
                 p5 = 1
                 for a in range(d):
                     o += (loc[m, a] - loc[n, a] + 2) * p5
                     p5 *= 5
-                lp = local[slot, o]
-                if lp < 0:  # the partner node carries nothing
-                    continue
-                k0 = base + lp * d
                 for g in range(d):
                     for h in range(d):
                         acc = 0.0
                         for e in range(d):
                             acc += T[n, g, h * d + e] * B[m, e]
-                        out[k0 + g * row + h] += acc
+                        blk[g, h] = acc
+                lp = local[sn, o] if sn >= 0 else -1
+                if lp >= 0:
+                    k0 = start[sn] * dd + lp * d
+                    row = (start[sn + 1] - start[sn]) * d
+                    for g in range(d):
+                        for h in range(d):
+                            out[k0 + g * row + h] += blk[g, h]
+                lp = local[sm, n_off - 1 - o] if sm >= 0 and m != n else -1
+                if lp >= 0:
+                    k0 = start[sm] * dd + lp * d
+                    row = (start[sm + 1] - start[sm]) * d
+                    for g in range(d):
+                        for h in range(d):
+                            out[k0 + g * row + h] += blk[h, g]
 
 
 def accumulate_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
