@@ -155,7 +155,8 @@ class ActiveSystem:
     # --------------------------------------------------------------------------- matrix
     def assemble(self, fixed_slots: np.ndarray) -> None:
         """Matrix ← M + the Hessian accumulated into ``values`` (``accumulate_hessian``, after
-        ``values[:] = 0``), with identity rows on ``fixed_slots``."""
+        ``values[:] = 0``), with identity rows on ``fixed_slots``. The constraints and the mass
+        are applied to ``values`` in place: call once per accumulation."""
         constrain_values(
             self.values,
             self.run_start,
