@@ -16,7 +16,9 @@ once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wal
 split by stage; ``mat``: how often the active set changed and the matrix and its pattern
 were rebuilt in the timed steps. Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
 resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
-``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½: memory against particle count,
+``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
+of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
+memory against particle count,
 ``bench/implicit_memory.py``), ``snow3d``, ``metal3d`` and ``metal2d`` (``runs/metal2d.toml``,
 E = 1e7, at Δt = 1e-3). The JSON record also has the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
@@ -46,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENES = {
     "sand2d": ("runs/sand2d.toml", 1e-3, 40, 200, 1.0),
     "snow2d": ("runs/snow2d.toml", 1e-3, 40, 200, 1.0),
+    "snow2d_impact": ("runs/snow2d.toml", 1e-3, 100, 200, 1.0),
     "metal2d_stiff": ("runs/metal2d_stiff.toml", 1e-2, 10, 200, 1.0),
     "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
     "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
