@@ -1,12 +1,14 @@
 """How tight must the implicit step's velocity criterion be? Implicit runs at several
 ``[integrator] tolerance`` values against the explicit ground truth.
 
-For each tolerance the scene runs implicitly at ``--dt`` up to ``--end`` (NN = ψ unless
-``--energy scene``), then ``pnetsim compare`` measures the grid-mass IoU over time against
-the ground truth and the particle positions against the tightest tolerance's run (Δx units).
-Printed: F₀ iterations per step, wall seconds, IoU mean / min / final against the ground
-truth, mean / max position difference to the tightest run. The ground truth is an explicit
-run of the same scene at its own Δt (``--reference DIR``; made here if DIR has none).
+For each tolerance the scene runs implicitly at ``--dt`` up to ``--end`` (NN = ψ;
+``--energy condensed``: von Mises materials minimize their condensed energy; ``--energy
+scene``: the scene's own energies), then ``pnetsim compare`` measures the grid-mass IoU over
+time against the ground truth and the particle positions against the tightest tolerance's
+run (Δx units). Printed: F₀ iterations per step, wall seconds, IoU mean / min / final
+against the ground truth, mean / max position difference to the tightest run. The ground
+truth is an explicit run of the same scene at its own Δt (``--reference DIR``; made here if
+DIR has none).
 
     .venv/bin/python runs/validation/implicit_tolerance.py --scene runs/sand2d.toml \\
         --reference out/tolerance/sand2d/explicit --end 0.3 --tolerances 1e-2,3e-3,1e-3
@@ -48,7 +50,7 @@ def main() -> None:
     ap.add_argument("--end", type=float, default=0.3, help="simulated seconds")
     ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
-    ap.add_argument("--energy", choices=("elastic", "scene"), default="elastic")
+    ap.add_argument("--energy", choices=("elastic", "condensed", "scene"), default="elastic")
     args = ap.parse_args()
     import numpy as np
 
@@ -68,11 +70,14 @@ def main() -> None:
         data = dict(base)
         data["integrator"] = {**base["integrator"], "type": "implicit", "dt": args.dt,
                               "tolerance": tol}  # fmt: skip
-        if args.energy == "elastic":
+        if args.energy in ("elastic", "condensed"):  # condensed: von Mises materials only
             data["materials"] = {
                 m: {k: v for k, v in t.items() if k not in ("energy", "mu_s")}
                 for m, t in base["materials"].items()
             }
+            for t in data["materials"].values():
+                if args.energy == "condensed" and t.get("plasticity") == "von_mises":
+                    t["energy"] = "condensed"
         out = args.out / name / f"implicit_tol_{tol:g}"
         wall, stats = _run(data, args.scene, out)
         runs.append((tol, out, wall, stats))
