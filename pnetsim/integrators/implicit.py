@@ -53,6 +53,8 @@ from pnetsim.particles import ParticleSet
 
 _R = PETSc.SNES.ConvergedReason
 REASONS = {v: k for k, v in vars(_R).items() if isinstance(v, int) and not k.startswith("_")}
+_KR = PETSc.KSP.ConvergedReason
+KSP_REASONS = {v: k for k, v in vars(_KR).items() if isinstance(v, int) and not k.startswith("_")}
 #: Which per-particle Hessian the Newton matrix uses for network energies (PETSc option).
 HESSIAN_OPTION = "pnetsim_hessian"
 #: Print each F₀ iteration's largest velocity change on rank 0 (PETSc option, like -snes_monitor).
@@ -260,7 +262,13 @@ class ImplicitIntegrator(ParticleGridStages):
                 self.snes.setKSP(main)
             self.stats["robust_solves"] += 1
         if reason < 0:
-            raise StepFailure(f"SNES {REASONS.get(reason, reason)}")
+            why = f"SNES {REASONS.get(reason, reason)}"
+            if reason == _R.DIVERGED_LINEAR_SOLVE:  # say how the robust linear solve failed
+                ksp = self._robust_ksp
+                kr = ksp.getConvergedReason()
+                why += f" (robust CG + GAMG: KSP {KSP_REASONS.get(kr, kr)}"
+                why += f" after {ksp.getIterationNumber()} iterations)"
+            raise StepFailure(why)
 
     def _snes_solve(self) -> int:
         self.snes.solve(None, self._X)

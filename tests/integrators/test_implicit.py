@@ -180,6 +180,27 @@ def test_the_robust_retry_survives_an_active_set_change():
     imp.destroy()
 
 
+def test_a_failed_linear_solve_names_how_the_robust_retry_failed():
+    from petsc4py import PETSc
+
+    opts = PETSc.Options()
+    tight = {"ksp_max_it": "1", "ksp_rtol": "1e-12", "robust_ksp_max_it": "1",
+             "robust_ksp_rtol": "1e-12"}  # fmt: skip
+    for k, v in tight.items():
+        opts.setValue(k, v)
+    try:
+        scene, imp = build(_drop(dt=5e-3, max_cutbacks=0), comm=MPI.COMM_SELF)
+        with pytest.raises(
+            SimulationError,
+            match=r"DIVERGED_LINEAR_SOLVE \(robust CG \+ GAMG: KSP DIVERGED_MAX_IT after 1 iter",
+        ):
+            imp.step(scene.integrator.dt)
+        imp.destroy()
+    finally:
+        for k in tight:
+            opts.delValue(k)
+
+
 def test_a_petsc_error_in_the_solve_stops_naming_the_step():
     from petsc4py import PETSc
 
