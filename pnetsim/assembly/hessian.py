@@ -225,7 +225,7 @@ def coo_indices(slot_global, start, pj, d, rows, cols):
     """Global row and column of every COO entry (row order, see the module doc). Rows come
     out sorted, and columns within a row wherever the slots of a block are numbered in global
     order (serial runs, owned nodes): PETSc's COO preallocation then sorts almost nothing
-    (3.7x faster than pair-major order on a 3D pattern)."""
+    (``bench/assembly_bench.py`` times both orders)."""
     k = 0
     for i in range(start.shape[0] - 1):
         ri = slot_global[i] * d

@@ -5,8 +5,8 @@ are left out: the unknown vector holds the d components of each node with ``m_i 
 nodes in the DMDA's order, numbered contiguously per rank. Constrained components (walls) stay
 in the system as identity rows (``assembly.hessian.constrain_values``), so the layout depends
 on the active node set only. The matrix and its COO pattern are rebuilt only when that set
-changes (a moving body changes it every step; a rebuild is ~1.5 s for the 13 M entries of the
-3D snowball: compiled COO indices in row order, which PETSc's preallocation need not sort).
+changes (a moving body changes it every step: the COO indices are compiled and in row order,
+which PETSc's preallocation need not sort; ``bench/assembly_bench.py`` times a rebuild).
 The Hessian is accumulated straight into the COO value array ``values``.
 
 ``to_grid`` and ``from_grid`` move vectors between this layout and the DMDA's. Collective:

@@ -1,0 +1,134 @@
+#!/usr/bin/env python
+"""What the implicit step's assembly kernels cost, on one rank, for one bench case.
+
+    .venv/bin/python bench/assembly_bench.py [--case snow3d] [--repeat 3]
+
+After one implicit step of the case (NN = ψ), so that its active system exists, it times
+(median of ``--repeat``): a matrix-pattern rebuild (``ActiveSystem._build_matrix``, what a
+moving body pays every step); PETSc's COO preallocation of the same entries in the row order
+pnetsim uses and in pair-major order (each node pair's d×d block together, the order before
+this stop); the gather of F(v) and the scatter of stresses (µs per particle); one Hessian
+accumulation into the COO values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import replace
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import numpy as np
+
+
+def _median_seconds(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--case", default="snow3d")
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    from pnetsim.assembly.deformation import gather_deformation, scatter_stress
+    from pnetsim.assembly.hessian import accumulate_hessian
+    from pnetsim.bench_implicit import ROOT, SCENES, _load
+    from pnetsim.boundary import Walls
+    from pnetsim.config import EnergyConfig
+    from pnetsim.integrators import ImplicitIntegrator
+    from pnetsim.sampling import sample_particles
+    from pnetsim.simulation import grid_for_scene
+
+    path, dt, _, _, dx_factor = SCENES[args.case]
+    scene = _load(ROOT / path, dt, dx_factor)
+    scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
+    grid = grid_for_scene(scene, MPI.COMM_SELF)
+    particles, n = sample_particles(scene, grid)
+    walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
+    integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
+    integ.step(dt)
+    sys_, d = integ.system, grid.dim
+    n_local, n_global = sys_.n_local * d, sys_.n_nodes * d
+    entries = sys_.n_pairs * d * d
+
+    rebuild = _median_seconds(lambda: sys_._build_matrix(n_local, n_global), args.repeat)
+
+    # The same entries in both orders: row order (pnetsim) and pair-major.
+    pair_slot = np.repeat(np.arange(sys_.run_start.shape[0] - 1), np.diff(sys_.run_start))
+    comp = np.arange(d)
+    pair_rows = sys_.slot_global[pair_slot][:, None, None] * d + comp[None, :, None]
+    pair_cols = sys_.slot_global[sys_.pj][:, None, None] * d + comp[None, None, :]
+    shape = (sys_.n_pairs, d, d)
+    orders = {
+        "pair-major": (
+            np.broadcast_to(pair_rows, shape).ravel().astype(PETSc.IntType),
+            np.broadcast_to(pair_cols, shape).ravel().astype(PETSc.IntType),
+        )
+    }
+    key = np.lexsort((orders["pair-major"][1], orders["pair-major"][0]))
+    orders["row order"] = (orders["pair-major"][0][key], orders["pair-major"][1][key])
+
+    def preallocate(rows, cols):
+        mat = PETSc.Mat().create(comm=MPI.COMM_SELF)
+        mat.setSizes(((n_local, n_global), (n_local, n_global)), bsize=d)
+        mat.setType(PETSc.Mat.Type.AIJ)
+        mat.setPreallocationCOO(rows, cols)
+        mat.destroy()
+
+    coo = {
+        k: _median_seconds(lambda r=r, c=c: preallocate(r, c), args.repeat)
+        for k, (r, c) in orders.items()
+    }
+
+    p, pot = integ.particles, integ.potential
+    v = np.random.default_rng(0).standard_normal(grid.create_local().getLocalSize())
+    v = v.reshape(-1, d)
+    F = np.empty_like(p.F)
+    gather = _median_seconds(
+        lambda: gather_deformation(v, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F),
+        args.repeat,
+    )
+    f = np.zeros_like(v)
+    scatter = _median_seconds(
+        lambda: scatter_stress(F, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, f),
+        args.repeat,
+    )
+    H = np.zeros((len(p), d * d, d * d))
+    H[:, range(d * d), range(d * d)] = 1.0
+    accumulate = _median_seconds(
+        lambda: accumulate_hessian(
+            H, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, sys_.node_slot,
+            sys_.pair_local, sys_.run_start, sys_.values,
+        ),
+        args.repeat,
+    )  # fmt: skip
+    del pot
+    print(
+        f"{args.case}: {n} particles, {sys_.n_nodes} active nodes, {sys_.n_pairs} node pairs, "
+        f"{entries} matrix entries (1 rank, median of {args.repeat})"
+    )
+    print(f"  pattern rebuild                      {rebuild:8.3f} s")
+    for k, t in coo.items():
+        print(f"  COO preallocation, {k:<17} {t:8.3f} s")
+    print(f"  gather F(v)                          {gather * 1e6 / n:8.3f} µs per particle")
+    print(f"  scatter stresses                     {scatter * 1e6 / n:8.3f} µs per particle")
+    print(f"  Hessian accumulation                 {accumulate * 1e6 / n:8.3f} µs per particle")
+    integ.destroy()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
