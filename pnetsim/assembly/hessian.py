@@ -33,12 +33,21 @@ def center_offset(dim: int) -> int:
     return (5**dim - 1) // 2
 
 
-@nb.njit(cache=True)
-def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
-    """``accumulate_hessian`` with d = 2 known to the compiler (its loops unroll)."""
-    d = 2
-    dd = 4
-    n_off = 25
+@nb.njit(cache=True, inline="always")
+def _add_block(out, start, slot, lp, d, dd, blk, transposed):
+    """out[entry(slot, lp, γ, δ)] += blk[γ, δ] (or blk[δ, γ]), row-order layout."""
+    k0 = start[slot] * dd + lp * d
+    row = (start[slot + 1] - start[slot]) * d
+    for g in range(d):
+        for h in range(d):
+            out[k0 + g * row + h] += blk[h, g] if transposed else blk[g, h]
+
+
+@nb.njit(cache=True, inline="always")
+def _accumulate(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out, d):
+    """``accumulate_hessian`` for a literal ``d`` (inlined, so its small loops unroll)."""
+    dd = d * d
+    n_off = 5**d
     W = np.empty((3, 3))
     DW = np.empty((3, 3))
     idx = np.empty(27, np.int64)
@@ -80,90 +89,24 @@ def _accumulate_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, loca
                         for e in range(d):
                             acc += T[n, g, h * d + e] * B[m, e]
                         blk[g, h] = acc
-                lp = local[sn, o] if sn >= 0 else -1
-                if lp >= 0:
-                    k0 = start[sn] * dd + lp * d
-                    row = (start[sn + 1] - start[sn]) * d
-                    for g in range(d):
-                        for h in range(d):
-                            out[k0 + g * row + h] += blk[g, h]
-                lp = local[sm, n_off - 1 - o] if sm >= 0 and m != n else -1
-                if lp >= 0:
-                    k0 = start[sm] * dd + lp * d
-                    row = (start[sm + 1] - start[sm]) * d
-                    for g in range(d):
-                        for h in range(d):
-                            out[k0 + g * row + h] += blk[h, g]
+                if sn >= 0 and local[sn, o] >= 0:
+                    _add_block(out, start, sn, local[sn, o], d, dd, blk, False)
+                if m != n and sm >= 0 and local[sm, n_off - 1 - o] >= 0:
+                    _add_block(out, start, sm, local[sm, n_off - 1 - o], d, dd, blk, True)
 
 
 @nb.njit(cache=True)
-def _accumulate_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
-    """``accumulate_hessian`` with d = 3 known to the compiler."""
-    d = 3
-    dd = 9
-    n_off = 125
-    W = np.empty((3, 3))
-    DW = np.empty((3, 3))
-    idx = np.empty(27, np.int64)
-    grad = np.empty((27, 3))
-    loc = np.empty((27, 3), np.int64)
-    B = np.empty((27, 3))
-    T = np.empty((27, 3, 9))
-    blk = np.empty((3, 3))
-    for q in range(x.shape[0]):
-        nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
-        s = dt * dt * vol0[q]
-        for n in range(nn):
-            for b in range(d):
-                acc = 0.0
-                for a in range(d):
-                    acc += Fn[q, a, b] * grad[n, a]
-                B[n, b] = acc
-            for g in range(d):
-                for col in range(dd):
-                    acc = 0.0
-                    for b in range(d):
-                        acc += Hq[q, g * d + b, col] * B[n, b]
-                    T[n, g, col] = s * acc
-        # Block (n, m) and, by symmetry, block (m, n) = (n, m)ᵀ: each pair computed once.
-        for n in range(nn):
-            sn = node_slot[idx[n]]
-            for m in range(n, nn):
-                sm = node_slot[idx[m]]
-                if sn < 0 and sm < 0:  # zero weight and gradient: nothing to carry
-                    continue
-                o = 0
-                p5 = 1
-                for a in range(d):
-                    o += (loc[m, a] - loc[n, a] + 2) * p5
-                    p5 *= 5
-                for g in range(d):
-                    for h in range(d):
-                        acc = 0.0
-                        for e in range(d):
-                            acc += T[n, g, h * d + e] * B[m, e]
-                        blk[g, h] = acc
-                lp = local[sn, o] if sn >= 0 else -1
-                if lp >= 0:
-                    k0 = start[sn] * dd + lp * d
-                    row = (start[sn + 1] - start[sn]) * d
-                    for g in range(d):
-                        for h in range(d):
-                            out[k0 + g * row + h] += blk[g, h]
-                lp = local[sm, n_off - 1 - o] if sm >= 0 and m != n else -1
-                if lp >= 0:
-                    k0 = start[sm] * dd + lp * d
-                    row = (start[sm + 1] - start[sm]) * d
-                    for g in range(d):
-                        for h in range(d):
-                            out[k0 + g * row + h] += blk[h, g]
+def _accumulate_kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
+    if x.shape[1] == 2:
+        _accumulate(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out, 2)
+    else:
+        _accumulate(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out, 3)
 
 
 def accumulate_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out):
     """out[entry(i, j, γ, δ)] += Δt² V⁰_q Σ_{βε} Hq[q][γβ, δε] b_iβ b_jε over particles (COO
     value array in ``coo_indices`` order; ``local``/``start`` from ``pair_runs``)."""
-    kernel = _accumulate_2d if x.shape[1] == 2 else _accumulate_3d
-    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out)
+    _accumulate_kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, local, start, out)
 
 
 @nb.njit(cache=True)
