@@ -20,6 +20,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from pnetsim.assembly.hessian import (
+    accumulate_hessian,
     center_offset,
     constrain_values,
     coo_indices,
@@ -153,10 +154,32 @@ class ActiveSystem:
         return flags[self.node_slot >= 0] > 0.5
 
     # --------------------------------------------------------------------------- matrix
-    def assemble(self, fixed_slots: np.ndarray) -> None:
-        """Matrix ← M + the Hessian accumulated into ``values`` (``accumulate_hessian``, after
-        ``values[:] = 0``), with identity rows on ``fixed_slots``. The constraints and the mass
-        are applied to ``values`` in place: call once per accumulation."""
+    def assemble(
+        self,
+        Hq: np.ndarray,
+        Fn: np.ndarray,
+        vol0: np.ndarray,
+        dt: float,
+        x: np.ndarray,
+        fixed_slots: np.ndarray,
+    ) -> None:
+        """Matrix ← M + Σ_q of the particles' Hessian blocks (``Hq`` = ∂²Ψ/∂F² per particle,
+        ``hessian.accumulate_hessian``) with identity rows on ``fixed_slots``."""
+        self.values[:] = 0.0
+        accumulate_hessian(
+            Hq,
+            Fn,
+            vol0,
+            dt,
+            x,
+            self.grid.inv_dx,
+            self.origin,
+            self.strides,
+            self.node_slot,
+            self.pair_local,
+            self.run_start,
+            self.values,
+        )
         constrain_values(
             self.values,
             self.run_start,

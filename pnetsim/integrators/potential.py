@@ -20,7 +20,6 @@ from petsc4py import PETSc
 
 from pnetsim import log
 from pnetsim.assembly.deformation import gather_deformation, scatter_stress
-from pnetsim.assembly.hessian import accumulate_hessian
 from pnetsim.assembly.system import ActiveSystem
 from pnetsim.grid import Grid
 from pnetsim.particles import ParticleSet
@@ -161,22 +160,7 @@ class IncrementalPotential:
             H = np.empty((F.shape[0], d2, d2))
             for i, sl in self.groups:
                 H[sl] = self.energies[i].hessian(F[sl])
-            sys.values[:] = 0.0
-            accumulate_hessian(
-                H,
-                self.p.F,
-                self.p.vol0,
-                self.dt,
-                self.p.x,
-                grid.inv_dx,
-                sys.origin,
-                sys.strides,
-                sys.node_slot,
-                sys.pair_local,
-                sys.run_start,
-                sys.values,
-            )
-            sys.assemble(self._fixed_slots)
+            sys.assemble(H, self.p.F, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
             if J != P:
                 J.assemble()
             self.evaluations["hessian"] += 1
