@@ -60,7 +60,7 @@ import sys
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +92,7 @@ class Entry:
     fine_interval: float = 1e-4
 
 
-#: The deck's 2D scenes with windows that fit a shared 2-core machine (see the module doc).
+#: The deck's 2D and 3D scenes with windows that fit a shared 2-core machine (module doc).
 DECK: dict[str, Entry] = {
     "sand2d": Entry(
         "runs/sand2d.toml",
@@ -616,16 +616,10 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
     base = tomllib.loads(scene_file.read_text())
     frame = float(base.get("output", {}).get("interval", 0.01))
     stable_dt = load_scene(scene_file, integrator="explicit").stable_dt()
-    entry = Entry(
-        entry.scene,
-        entry.models,
-        entry.large_dt,
-        entry.fine_dt,
-        entry.truth_dt,
-        args.end_time or entry.end,
-        (args.fine_end_time or entry.fine_end) if entry.fine_dt is not None else entry.fine_end,
-        entry.interval,
-        entry.fine_interval,
+    entry = replace(
+        entry,
+        end=args.end_time or entry.end,
+        fine_end=(args.fine_end_time or entry.fine_end) if entry.fine_dt else entry.fine_end,
     )
     specs = plan(name, entry, args.energies, stable_dt)
     # longest first, so that two jobs at a time finish together
@@ -715,7 +709,7 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
             plot_frames(name, fine, [entry.fine_end], where / f"{name}_frames_fine.png",
                         "short window", entry.fine_interval / 2)  # fmt: skip
             written.append(f"{name}_frames_fine.png")
-        if base["domain"].get("size") and len(base["domain"]["size"]) == 3:
+        if len(base["domain"]["size"]) == 3:
             written += render_3d(name, large, where)
     where = ", ".join(_rel(w) for w in [out, *figs])
     print(f"figures: {', '.join(dict.fromkeys(written))} in {where}")
