@@ -93,9 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, (r, c) in orders.items()
     }
 
-    p, pot = integ.particles, integ.potential
-    v = np.random.default_rng(0).standard_normal(grid.create_local().getLocalSize())
-    v = v.reshape(-1, d)
+    p = integ.particles
+    v = np.random.default_rng(0).standard_normal((sys_.node_slot.shape[0], d))  # ghosted block
     F = np.empty_like(p.F)
     gather = _median_seconds(
         lambda: gather_deformation(v, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F),
@@ -115,7 +114,6 @@ def main(argv: list[str] | None = None) -> int:
         ),
         args.repeat,
     )  # fmt: skip
-    del pot
     print(
         f"{args.case}: {n} particles, {sys_.n_nodes} active nodes, {sys_.n_pairs} node pairs, "
         f"{entries} matrix entries (1 rank, median of {args.repeat})"
