@@ -102,19 +102,18 @@ def stages(case: str) -> int:
     mark("integrator")
     build, hessian = ActiveSystem._build_matrix, integ.potential.hessian
 
-    def timed_build(system, *a):
+    def marked_build(system, *a):
         build(system, *a)
         mark("matrix pattern")
 
-    def timed_hessian(*a):
+    def marked_hessian(*a):
         first = integ.potential.evaluations["hessian"] == 0
         hessian(*a)
         if first:
             mark("first Hessian")
 
-    ActiveSystem._build_matrix = timed_build
-    integ.potential.hessian = timed_hessian
-    integ.snes.setJacobian(timed_hessian, integ.system.mat, integ.system.mat)
+    ActiveSystem._build_matrix = marked_build
+    integ.potential.hessian = marked_hessian
     try:
         integ.step(dt)
     finally:
