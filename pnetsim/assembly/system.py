@@ -1,8 +1,10 @@
 """The Newton system on the active grid DOFs: every velocity component of every node with mass.
 
 Empty nodes of a mostly empty box would be most of the unknowns (and of GAMG's work), so they
-are left out: the unknown vector holds the d components of each node with ``m_i > 0``, owned
-nodes in the DMDA's order, numbered contiguously per rank. Constrained components (walls) stay
+are left out: the unknown vector holds the d components of each node with ``m_i > ε m_max``
+(``NEGLIGIBLE_MASS``), owned nodes in the DMDA's order, numbered contiguously per rank. The
+*light* nodes, 0 < m_i ≤ ε m_max, are no unknowns either: the solve gives them a prescribed
+velocity (their predicted one, ``to_grid``). Constrained components (walls) stay
 in the system as identity rows (``assembly.hessian.constrain_values``), so the layout depends
 on the active node set only. The matrix and its COO pattern are rebuilt only when that set
 changes (a moving body changes it every step: the COO indices are compiled and in row order,
@@ -30,6 +32,13 @@ from pnetsim.assembly.hessian import (
 )
 from pnetsim.assembly.stencil import block_strides
 from pnetsim.grid import Grid
+
+#: ε: a node is an unknown only if its mass exceeds ε times the heaviest node's. A lighter one
+#: sits at a far corner of a lone particle's stencil (weight ≲ 1e-9): it carries no momentum
+#: to speak of, but its rows are singular in floating point. Kept as unknowns, such nodes in a
+#: 3D snowball's powder front (masses down to 4e-12 of the largest) made the inode block SOR
+#: of both GAMG solvers fail with a zero pivot (KSP DIVERGED_PCSETUP_FAILED) at every Δt.
+NEGLIGIBLE_MASS = 1e-10
 
 
 class ActiveSystem:
@@ -63,11 +72,14 @@ class ActiveSystem:
 
     # --------------------------------------------------------------------------- numbering
     def update(self, mass: PETSc.Vec) -> bool:
-        """Number the nodes with mass in ``mass`` (DMDA scalar global vector); rebuild the
-        matrix if the set changed. Return whether it did. Collective."""
+        """Number the nodes with (non-negligible) mass in ``mass`` (DMDA scalar global vector);
+        rebuild the matrix if the set changed. Return whether it did. Collective."""
         d = self.dim
         m_owned = mass.getArray(readonly=True)
-        self.owned_nodes = np.flatnonzero(m_owned > 0.0)
+        m_max = self.comm.allreduce(float(m_owned.max(initial=0.0)), op=MPI.MAX)
+        heavy = m_owned > NEGLIGIBLE_MASS * m_max
+        self.owned_nodes = np.flatnonzero(heavy)
+        self.light_nodes = np.flatnonzero(~heavy & (m_owned > 0.0))
         n_local = self.owned_nodes.shape[0]
         start = self.comm.exscan(n_local) or 0
         self.n_nodes = self.comm.allreduce(n_local, op=MPI.SUM)
@@ -132,12 +144,17 @@ class ActiveSystem:
         )
         return vec
 
-    def to_grid(self, x: PETSc.Vec | np.ndarray, grid_vec: PETSc.Vec) -> None:
-        """DMDA global vector ← active vector (zero on inactive nodes)."""
+    def to_grid(
+        self, x: PETSc.Vec | np.ndarray, grid_vec: PETSc.Vec, light: np.ndarray | None = None
+    ) -> None:
+        """DMDA global vector ← active vector; ``light`` (``(len(light_nodes), d)``) on the
+        light nodes, zero on those and on empty ones without it."""
         values = x.getArray(readonly=True) if isinstance(x, PETSc.Vec) else x
         g = grid_vec.getArray().reshape(-1, self.dim)
         g[:] = 0.0
         g[self.owned_nodes] = values.reshape(-1, self.dim)
+        if light is not None:
+            g[self.light_nodes] = light
 
     def from_grid(self, grid_vec: PETSc.Vec, out: np.ndarray) -> None:
         """Active array ``out`` (n_local·d) ← the active nodes of a DMDA global vector."""

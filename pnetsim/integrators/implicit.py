@@ -6,7 +6,8 @@ One step is a pipeline of named stages:
     → return mapping (F, h) → domain check → migrate
 
 The solve minimizes E(v) over the grid velocities of the nodes with mass
-(``potential.IncrementalPotential``) with PETSc SNES: the objective is E (so the line search
+(``potential.IncrementalPotential``; nodes of negligible mass keep their predicted velocity,
+``assembly.system.NEGLIGIBLE_MASS``) with PETSc SNES: the objective is E (so the line search
 decreases the energy), the function ∇E, the Jacobian the SPD-projected Hessian. Defaults:
 ``newtonls`` with the ``bt`` line search, CG + GAMG (block size d, rigid-body near-null space).
 They are set in code, then ``setFromOptions()``: every ``-snes_*``, ``-ksp_*``, ``-pc_*`` option
@@ -289,10 +290,15 @@ class ImplicitIntegrator(ParticleGridStages):
 
     # ------------------------------------------------------------------------------ stages
     def _predict(self, dt: float) -> np.ndarray:
-        """Number the active DOFs; v* = v^n + Δt g there; the initial guess and constraints."""
+        """Number the active DOFs; v* = v^n + Δt g there; the initial guess and constraints;
+        the light nodes' velocity, which the solve keeps at their v*."""
         sys, d = self.system, self.grid.dim
         if sys.update(self._mass) or self._X is None:
             self._attach_system()
+        light = sys.light_nodes
+        m_light = self._mass.getArray(readonly=True)[light]
+        p_light = self._mom.getArray(readonly=True).reshape(-1, d)[light]
+        self._v_light = p_light / m_light[:, None] + dt * self.gravity
         n = sys.n_local * d
         mom = np.empty(n)
         sys.from_grid(self._mom, mom)
@@ -331,7 +337,9 @@ class ImplicitIntegrator(ParticleGridStages):
         Each F₀ iteration is one full SNES solve (``nesting = "solve"``) or one Newton step
         (``"newton"``); its result Φ(v_j) is mixed with earlier ones (``anderson_depth``)."""
         v_star = self._predict(dt)
-        self.potential.begin(self.particles, self._material_groups(), dt, v_star, self._held)
+        self.potential.begin(
+            self.particles, self._material_groups(), dt, v_star, self._held, self._v_light
+        )
         comm, cap = self.grid.comm, self.settings.max_fixed_point_iterations
         self._one_newton = self.relaxed and self.settings.nesting == "newton"
         if self.relaxed:
@@ -373,7 +381,7 @@ class ImplicitIntegrator(ParticleGridStages):
                 if self.relaxed
                 else f"the separating-wall active set did not settle in {cap} solves"
             )
-        self.system.to_grid(self._X, self._mom)
+        self.system.to_grid(self._X, self._mom, self._v_light)
         self.walls.apply(self.grid.global_view(self._mom))  # friction; constraints already hold
 
     # ------------------------------------------------------------------------------ step

@@ -50,10 +50,12 @@ class IncrementalPotential:
         dt: float,
         v_star: np.ndarray,
         fixed: np.ndarray,
+        v_light: np.ndarray | None = None,
     ) -> None:
-        """Freeze the step's data: particles (F^n = ``particles.F``), Δt, v*, constraints."""
+        """Freeze the step's data: particles (F^n = ``particles.F``), Δt, v*, constraints,
+        and the prescribed velocities of the light nodes (``ActiveSystem.to_grid``)."""
         self.p, self.groups, self.dt = particles, groups, dt
-        self.v_star = v_star
+        self.v_star, self.v_light = v_star, v_light
         self.mass = self.system.dof_mass
         self.F = np.empty_like(particles.F)
         self.P = np.empty_like(particles.F)
@@ -76,7 +78,7 @@ class IncrementalPotential:
         if self.grid.comm.allreduce(same, op=MPI.LAND):  # every rank decides alike
             return self.F
         sys, grid = self.system, self.grid
-        sys.to_grid(x, self._v)
+        sys.to_grid(x, self._v, self.v_light)
         grid.da.globalToLocal(self._v, self._v_local)
         gather_deformation(
             self._v_local.getArray(readonly=True).reshape(-1, grid.dim),

@@ -65,6 +65,46 @@ def test_free_fall_is_exact(dim):
     integ.destroy()
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_nodes_of_negligible_mass_are_no_unknowns_and_keep_their_predicted_velocity(dim):
+    """A lone particle at x/Δx = 10.5 − 1e-6 per axis gives its lowest stencil nodes a weight
+    of 5e-13 per axis: they stay out of the system (singular rows in floating point) and move
+    with their predicted velocity, so the lone particle's free fall stays exact (with those
+    nodes at rest, its F would drift by ~1e-8 per step)."""
+    from pnetsim.assembly.system import NEGLIGIBLE_MASS
+
+    v0 = [0.3] + [0.0] * (dim - 1)
+    data = scene_dict(
+        dim,
+        materials={"m": SOFT},
+        bodies=[_box(dim, [0.4] * dim, [0.5] * dim, velocity=v0)],
+        integrator={"dt": 2e-3, "type": "implicit"},
+    )
+    scene, integ = build(data)
+    p, comm = integ.particles, integ.grid.comm
+    lone = np.full(dim, (10.5 - 1e-6) * scene.domain.dx)
+    mine = bool(integ.grid.owns(lone[None])[0]) and len(p) > 0
+    if mine:
+        p.x[np.argmin(np.linalg.norm(p.x - lone, axis=1))] = lone
+    assert comm.allreduce(int(mine)) == 1
+    dt, n = scene.integrator.dt, 10
+    integ.step(dt)  # the particle then moves off the exact position: the first step tests it
+    light = integ.system.light_nodes
+    m = integ._mass.getArray(readonly=True)
+    m_max = comm.allreduce(float(m.max(initial=0.0)), op=MPI.MAX)
+    assert comm.allreduce(len(light)) == 3**dim - 2**dim  # a 5e-13 weight on some axis
+    assert_all_ranks(np.all(m[light] <= NEGLIGIBLE_MASS * m_max), "light means negligible")
+    assert_all_ranks(np.all(m[integ.system.owned_nodes] > NEGLIGIBLE_MASS * m_max), "heavy")
+    for _ in range(n - 1):
+        integ.step(dt)
+    p = gather_by_id(integ.particles)
+    g = np.asarray(scene.integrator.gravity)
+    assert_all_ranks(np.allclose(p["v"], np.asarray(v0) + n * dt * g, atol=1e-9), "velocity")
+    assert_all_ranks(np.allclose(p["F"], np.eye(dim), atol=1e-9), "F stays I")
+    integ.destroy()
+
+
 def _drop(dim: int = 2, dt: float = 2e-4, **integrator) -> dict:
     return scene_dict(
         dim,
