@@ -84,6 +84,8 @@ class Simulation:
         self.integrator: Integrator = integrator_class(scene.integrator.type).from_scene(
             scene, self.grid, particles, self.walls
         )
+        # Its failure messages name steps counted from the run's start, not the restart's.
+        self.integrator.step_index = self.step * self.stepping.substeps
         # Nothing above touches the output directory; from here on, a failure undoes this run's.
         run_dir = None if restart else prepare_run_dir(self.out_dir, comm, force=force)
         try:

@@ -117,7 +117,8 @@ def test_implicit_plastic_run_restarts_exactly():
 
     run(column(0.064), tmp / "whole", comm)
     run(column(0.032), tmp / "split", comm)
-    run(column(0.064), tmp / "split", comm, restart=True)
+    resumed = run(column(0.064), tmp / "split", comm, restart=True)
+    assert resumed.integrator.step_index == 32  # failure messages count from the run's start
     a, b = read_frame(tmp / "whole" / "particles.h5"), read_frame(tmp / "split" / "particles.h5")
     assert_all_ranks(a["step"] == b["step"] == 32, f"final steps {a['step']} {b['step']}")
     assert_all_ranks(a["plastic_strain"].max() > 1e-3, "the block yielded")

@@ -33,6 +33,8 @@ class Integrator(Protocol):
     """What ``Simulation`` needs of a time integrator. Collective: ``step``."""
 
     particles: ParticleSet
+    #: Steps taken since the run's start (substeps counted), for the messages that name one.
+    step_index: int
 
     @classmethod
     def time_stepping(cls, scene: Scene) -> tuple[float, int]:
