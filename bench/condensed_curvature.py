@@ -7,7 +7,11 @@ iteration, what the per-particle Hessians ∂²W/∂F² look like before their P
 - ``plastic``: particles beyond the yield radius; ``flips``: how many changed side since the
   previous iteration (the kink of W at the surface);
 - ``neg``: particles whose most negative eigenvalue is below −h, with h = ρΔx²/Δt² the inertia
-  a grid-scale mode sees in F-space, and ``min eig`` the most negative one (Pa).
+  a grid-scale mode sees in F-space, and ``min eig`` the most negative one (Pa);
+- ``F:`` the step's kinematics, A = F(v) Fⁿ⁻¹ − I = Δt∇v: the rotation angle |skew A| and
+  |tr A| (50th/99th percentile, max) and |J − 1| = |det F/det Fⁿ − 1|. The linear update
+  I + A is no rotation: a rotation by θ alone gives J − 1 = θ² (2D), so a turning, nearly
+  incompressible particle must be compressed by tr A ≈ −θ² to keep its volume.
 
 A projected Newton step drops that negative curvature; where it exceeds h the Newton matrix
 is far from the true Hessian and Newton converges linearly at best. Usage::
@@ -65,8 +69,23 @@ def main() -> None:
         """CondensedEnergy that reports its unprojected Hessians each time SNES asks."""
 
         plastic_before: np.ndarray | None = None
+        Fn: np.ndarray | None = None  # this material's F^n, set before each step
 
         def hessian(self, F: np.ndarray) -> np.ndarray:
+            A = F @ np.linalg.inv(self.Fn) - np.eye(F.shape[1])
+            skew = 0.5 * (A - np.swapaxes(A, 1, 2))
+            theta = np.linalg.norm(skew, axis=(1, 2)) / np.sqrt(2.0)
+            dJ = np.linalg.det(F) / np.linalg.det(self.Fn) - 1.0
+
+            def pct(a: np.ndarray) -> str:
+                q = np.percentile(np.abs(a), [50, 99, 100])
+                return "/".join(f"{v:.2g}" for v in q)
+
+            print(
+                f"    F: |theta| {pct(theta)} rad  |tr A| {pct(np.trace(A, axis1=1, axis2=2))}"
+                f"  |J-1| {pct(dJ)}",
+                flush=True,
+            )
             eps = np.log(np.maximum(np.abs(svd(F)[1]), SIGMA_MIN))
             s = np.linalg.norm(eps - eps.mean(axis=1, keepdims=True), axis=1)
             plastic = s > self.model._radial_constants(self.state)[0]
@@ -86,10 +105,12 @@ def main() -> None:
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
     integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
     index = scene.material_names.index(args.material)
-    integ.energies[index] = integ.potential.energies[index] = Probe(model)
+    probe = integ.energies[index] = integ.potential.energies[index] = Probe(model)
     print(f"{path.name}: {args.material}, E = {model.E:g} Pa, dt = {dt:g} s, h = {h:.3g} Pa")
     try:
         for _ in range(args.steps):
+            sl = dict(integ._material_groups())[index]
+            probe.Fn = integ.particles.F[sl].copy()
             integ.step(dt)
         print(f"{args.steps} step(s) converged: {integ.stats['newton']} Newton iterations")
     except SimulationError as exc:
