@@ -36,7 +36,7 @@ from pnetsim.grid import Grid
 #: ε: a node is an unknown only if its mass exceeds ε times the heaviest node's. A lighter one
 #: sits at a far corner of a lone particle's stencil (weight ≲ 1e-9): it carries no momentum
 #: to speak of, but its rows are singular in floating point. Kept as unknowns, such nodes in a
-#: 3D snowball's powder front (masses down to 4e-12 of the largest) made the inode block SOR
+#: 3D snowball's powder front (4e-16 kg against a median 1e-4 kg) made the inode block SOR
 #: of both GAMG solvers fail with a zero pivot (KSP DIVERGED_PCSETUP_FAILED) at every Δt.
 NEGLIGIBLE_MASS = 1e-10
 
