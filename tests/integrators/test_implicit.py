@@ -40,18 +40,21 @@ def _box(dim, lower, upper, material="m", velocity=None):
     return body
 
 
+def _flying_box(dim: int, velocity: list[float]) -> dict:
+    return scene_dict(
+        dim,
+        materials={"m": SOFT},
+        bodies=[_box(dim, [0.4] * dim, [0.5] * dim, velocity=velocity)],
+        integrator={"dt": 2e-3, "type": "implicit"},
+    )
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
 def test_free_fall_is_exact(dim):
     """In flight E is minimized by v* = v + Δt g with F = I: the discrete free-fall law."""
     v0 = [0.3] + [0.0] * (dim - 1)
-    data = scene_dict(
-        dim,
-        materials={"m": SOFT},
-        bodies=[_box(dim, [0.4] * dim, [0.5] * dim, velocity=v0)],
-        integrator={"dt": 2e-3, "type": "implicit"},
-    )
-    scene, integ = build(data)
+    scene, integ = build(_flying_box(dim, v0))
     dt, n = scene.integrator.dt, 10
     x0 = gather_by_id(integ.particles)["x"]
     for _ in range(n):
@@ -75,13 +78,7 @@ def test_nodes_of_negligible_mass_are_no_unknowns_and_keep_their_predicted_veloc
     from pnetsim.assembly.system import NEGLIGIBLE_MASS
 
     v0 = [0.3] + [0.0] * (dim - 1)
-    data = scene_dict(
-        dim,
-        materials={"m": SOFT},
-        bodies=[_box(dim, [0.4] * dim, [0.5] * dim, velocity=v0)],
-        integrator={"dt": 2e-3, "type": "implicit"},
-    )
-    scene, integ = build(data)
+    scene, integ = build(_flying_box(dim, v0))
     p, comm = integ.particles, integ.grid.comm
     lone = np.full(dim, (10.5 - 1e-6) * scene.domain.dx)
     mine = bool(integ.grid.owns(lone[None])[0]) and len(p) > 0
