@@ -1,4 +1,5 @@
-"""The Newton system on the active grid DOFs: every velocity component of every node with mass.
+"""The Newton system on the active grid DOFs: every velocity component of every node whose mass
+is not negligible.
 
 Empty nodes of a mostly empty box would be most of the unknowns (and of GAMG's work), so they
 are left out: the unknown vector holds the d components of each node with ``m_i > ε m_max``
