@@ -17,8 +17,10 @@ Plastic materials use the relaxed energy Ψ(F; F₀, h) (``energy.RelaxedEnergy`
 
     F₀ ← F(v^j),  h ← h(Z(F₀)),  v^{j+1} = argmin E(v; F₀, h)
 
-repeats until no nodal velocity changes by more than ``tolerance · U`` (``[integrator]``),
-U = max(max_i |v*_i|, |g| Δt). Newton stops on the same velocity criterion (or PETSc's rtol/atol
+repeats until no nodal momentum changes by more than ``tolerance · U · m_max`` in an iteration
+(``[integrator]``; ``max_i (m_i/m_max)|Δv_i| ≤ tolerance · U``, m_max the heaviest node's
+mass, U = max(max_i |v*_i|, |g| Δt); ``criterion = "velocity"``: max_i |Δv_i|). Newton
+stops on the same criterion (or PETSc's rtol/atol
 on ‖∇E‖, or its max_it). Walls: sticky and slip components are held at zero (identity rows);
 separating walls are an active set, updated between solves: a component moving into its wall
 is held, a held one whose reaction pulls away from the wall (∂E/∂v_n of the allowed sign) is
@@ -233,7 +235,7 @@ class ImplicitIntegrator(ParticleGridStages):
             return _R.CONVERGED_FNORM_ABS if fnorm <= atol else _R.ITERATING
         if self._one_newton:  # nesting = "newton": F₀ moves after every Newton step
             return _R.CONVERGED_ITS
-        step = _global_max_abs(x - self._x_prev, self.grid.comm)
+        step = self._change(x, self._x_prev)
         self._x_prev[:] = x
         if step <= self._vtol:
             return _R.CONVERGED_SNORM_RELATIVE
@@ -305,6 +307,10 @@ class ImplicitIntegrator(ParticleGridStages):
         v_star = mom / sys.dof_mass + np.tile(dt * self.gravity, sys.n_local)
         scale = max(_global_max_abs(v_star, self.grid.comm), np.linalg.norm(self.gravity) * dt)
         self._vtol = self.settings.tolerance * max(scale, 1e-12)
+        self._weight, self._norm_name = None, ""
+        if self.settings.criterion == "momentum":
+            self._norm_name = "(m/m_max)"
+            self._weight = sys.dof_mass / max(_global_max_abs(sys.dof_mass, self.grid.comm), 1e-300)
         self._sign = self._wall_sign[sys.owned_nodes].ravel()
         self._wall_held = self._wall_fixed[sys.owned_nodes].ravel()
         self._held = self._wall_held | (self._sign * v_star > 0)
@@ -312,6 +318,26 @@ class ImplicitIntegrator(ParticleGridStages):
         x[:] = v_star
         x[self._held] = 0.0
         return v_star
+
+    def _change(self, x: np.ndarray, previous: np.ndarray) -> float:
+        """The largest nodal change between two velocity iterates that ``tolerance`` bounds:
+        |Δv_i| (``criterion = "velocity"``) or (m_i/m_max)|Δv_i| (``"momentum"``). Collective."""
+        dx = x - previous
+        return _global_max_abs(dx if self._weight is None else self._weight * dx, self.grid.comm)
+
+    def _print_iteration(self, x, start, change: float, moved_walls: bool) -> None:
+        """``-pnetsim_fixed_point_monitor``: the iteration's change and how many DOFs exceed
+        the tolerance. Collective."""
+        dx = np.abs(x - start) if self._weight is None else self._weight * np.abs(x - start)
+        above = self.grid.comm.allreduce(int(np.count_nonzero(dx > self._vtol)))
+        total = self.grid.comm.allreduce(x.size)
+        if self.grid.comm.rank == 0:
+            print(
+                f"  F0 iteration {self.stats['fixed_point']}: max {self._norm_name}|dv| = "
+                f"{change:.3e} m/s (tolerance {self._vtol:.3e}; {above} of {total} DOFs above)"
+                f"{', walls changed' if moved_walls else ''}",
+                flush=True,
+            )
 
     def _update_active_set(self) -> bool:
         """Hold separating components that move into their wall, release those pulled away.
@@ -340,7 +366,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self.potential.begin(
             self.particles, self._material_groups(), dt, v_star, self._held, self._v_light
         )
-        comm, cap = self.grid.comm, self.settings.max_fixed_point_iterations
+        cap = self.settings.max_fixed_point_iterations
         self._one_newton = self.relaxed and self.settings.nesting == "newton"
         if self.relaxed:
             self.potential.expand(self.potential.deform(self._X))
@@ -356,16 +382,12 @@ class ImplicitIntegrator(ParticleGridStages):
                 if not moved_walls:
                     break
                 continue
-            change = _global_max_abs(x - start, comm)
+            change = self._change(x, start)
             if last_change:
                 self.contraction.append(change / last_change)
             previous_change, last_change = last_change, change
-            if self._monitor and comm.rank == 0:
-                print(
-                    f"  F0 iteration {self.stats['fixed_point']}: max |dv| = {change:.3e} m/s "
-                    f"(tolerance {self._vtol:.3e}){', walls changed' if moved_walls else ''}",
-                    flush=True,
-                )
+            if self._monitor:
+                self._print_iteration(x, start, change, moved_walls)
             if change <= self._vtol and not moved_walls:
                 break
             if moved_walls or (previous_change and change > 2.0 * previous_change):
@@ -377,7 +399,8 @@ class ImplicitIntegrator(ParticleGridStages):
         else:
             raise StepFailure(
                 f"the F0 fixed-point loop reached its cap of {cap} iterations "
-                f"(last velocity change {last_change:.3g} m/s, tolerance {self._vtol:.3g} m/s)"
+                f"(last {'mass-weighted ' if self._weight is not None else ''}velocity change "
+                f"{last_change:.3g} m/s, tolerance {self._vtol:.3g} m/s)"
                 if self.relaxed
                 else f"the separating-wall active set did not settle in {cap} solves"
             )

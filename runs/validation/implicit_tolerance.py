@@ -1,11 +1,13 @@
 """How tight must the implicit step's velocity criterion be? Implicit runs at several
-``[integrator] tolerance`` values against the explicit ground truth.
+``[integrator] tolerance`` values (and ``--criteria``, the ``criterion`` key) against the
+explicit ground truth.
 
 For each tolerance the scene runs implicitly at ``--dt`` up to ``--end`` (NN = ψ;
 ``--energy condensed``: von Mises materials minimize their condensed energy; ``--energy
 scene``: the scene's own energies), then ``pnetsim compare`` measures the grid-mass IoU over
 time against the ground truth and the particle positions against the tightest tolerance's
-run (Δx units). Printed: F₀ iterations per step, wall seconds, IoU mean / min / final
+run (Δx units; the tightest: the first criterion's smallest tolerance). Printed: F₀
+iterations per step, cutbacks, wall seconds, IoU mean / min / final
 against the ground truth, mean / max position difference to the tightest run. The ground
 truth is an explicit run of the same scene at its own Δt (``--reference DIR``; made here if
 DIR has none).
@@ -50,6 +52,7 @@ def main() -> None:
     ap.add_argument("--end", type=float, default=0.3, help="simulated seconds")
     ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
+    ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "momentum"')
     ap.add_argument("--energy", choices=("elastic", "condensed", "scene"), default="elastic")
     args = ap.parse_args()
     import numpy as np
@@ -66,10 +69,11 @@ def main() -> None:
         print(f"ground truth: explicit, dt = {data['integrator']['dt']:g} s, {wall:.1f} s wall")
     tols = sorted((float(t) for t in args.tolerances.split(",")), reverse=True)
     runs = []
-    for tol in tols:
+    criteria = args.criteria.split(",")
+    for criterion, tol in ((c, t) for c in criteria for t in tols):
         data = dict(base)
         data["integrator"] = {**base["integrator"], "type": "implicit", "dt": args.dt,
-                              "tolerance": tol}  # fmt: skip
+                              "tolerance": tol, "criterion": criterion}  # fmt: skip
         if args.energy in ("elastic", "condensed"):  # condensed: von Mises materials only
             data["materials"] = {
                 m: {k: v for k, v in t.items() if k not in ("energy", "mu_s")}
@@ -78,23 +82,25 @@ def main() -> None:
             for t in data["materials"].values():
                 if args.energy == "condensed" and t.get("plasticity") == "von_mises":
                     t["energy"] = "condensed"
-        out = args.out / name / f"implicit_tol_{tol:g}"
+        out = args.out / name / f"implicit_{criterion}_{tol:g}"
         wall, stats = _run(data, args.scene, out)
-        runs.append((tol, out, wall, stats))
+        runs.append((criterion, tol, out, wall, stats))
     dx = base["domain"]["dx"]
-    tight = runs[-1][1]
+    tight = runs[len(tols) - 1]
     print(
         f"{name}: implicit dt = {args.dt:g} s to t = {args.end:g} s, energy {args.energy}; "
-        f"IoU against {ref}; positions against tolerance {runs[-1][0]:g}"
+        f"IoU against {ref}; positions against {tight[0]} tolerance {tight[1]:g}"
     )
-    print(f"{'tolerance':>10}{'F0/step':>9}{'wall s':>9}{'IoU mean':>10}{'IoU min':>9}"
-          f"{'IoU final':>10}{'dx mean':>9}{'dx max':>8}")  # fmt: skip
-    for tol, out, wall, stats in runs:
+    print(f"{'criterion':>10}{'tolerance':>10}{'F0/step':>9}{'cut':>5}{'wall s':>9}"
+          f"{'IoU mean':>10}{'IoU min':>9}{'IoU final':>10}{'dx mean':>9}"
+          f"{'dx max':>8}")  # fmt: skip
+    for criterion, tol, out, wall, stats in runs:
         c = compare_runs(ref, out)
-        p = compare_runs(tight, out).position_error
+        p = compare_runs(tight[2], out).position_error
         steps = max(stats.get("steps", 0), 1)
         print(
-            f"{tol:>10g}{stats.get('fixed_point', 0) / steps:>9.1f}{wall:>9.1f}"
+            f"{criterion:>10}{tol:>10g}{stats.get('fixed_point', 0) / steps:>9.1f}"
+            f"{stats.get('cutbacks', 0):>5d}{wall:>9.1f}"
             f"{c.iou.mean():>10.3f}{c.iou.min():>9.3f}{c.iou[-1]:>10.3f}"
             f"{np.nanmean(p[:, 0]) / dx:>9.3f}{np.nanmax(p[:, 1]) / dx:>8.2f}"
         )

@@ -1,5 +1,7 @@
 """The implicit integrator against analysis, the explicit ground truth, and itself on 2 ranks."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import assert_all_ranks, gather_by_id, scene_dict
@@ -409,6 +411,49 @@ def test_designs_reach_the_same_step(nesting, anderson):
     assert np.abs(a["x"] - b["x"]).max() < 1e-6 * scene.domain.dx
     ref.destroy()
     imp.destroy()
+
+
+@pytest.mark.mpi
+def test_the_momentum_criterion_weighs_each_node_change_by_its_mass_over_the_heaviest():
+    """criterion = "momentum": a change of 1 m/s at the globally lightest DOF counts as
+    m_light/m_max, at the heaviest as 1 (the mass maximum is global: 2 ranks)."""
+    comm = MPI.COMM_WORLD
+    scene, imp = build(_column(criterion="momentum"), comm=comm)
+    imp.step(scene.integrator.dt)  # numbers the DOFs and sets the weights
+    m = imp.system.dof_mass
+    lo = comm.allreduce((float(m.min(initial=np.inf)), comm.rank), op=MPI.MINLOC)
+    hi = comm.allreduce((float(m.max(initial=0.0)), comm.rank), op=MPI.MAXLOC)
+    x = np.zeros_like(m)
+    for (mass, owner), expect in ((lo, lo[0] / hi[0]), (hi, 1.0)):
+        dv = x.copy()
+        if comm.rank == owner:
+            dv[np.flatnonzero(m == mass)[0]] = 1.0
+        change = imp._change(dv, x)
+        assert_all_ranks(np.isclose(change, expect, rtol=1e-12), f"{change} vs {expect}")
+    assert lo[0] / hi[0] < 0.1  # the column's edges have light nodes: the test discriminates
+    imp.settings = replace(imp.settings, criterion="velocity")
+    imp._predict(scene.integrator.dt)
+    dv = x.copy()
+    if comm.rank == lo[1]:
+        dv[np.flatnonzero(m == lo[0])[0]] = 1.0
+    assert_all_ranks(imp._change(dv, x) == 1.0, "velocity: every node counts alike")
+    imp.destroy()
+
+
+def test_the_momentum_criterion_reaches_the_same_step_when_tight():
+    """Both criteria bound the same fixed point: at a tight tolerance they agree."""
+    runs = [
+        build(_column(tolerance=1e-9, criterion=c, max_fixed_point_iterations=400),
+              comm=MPI.COMM_SELF)
+        for c in ("velocity", "momentum")
+    ]  # fmt: skip
+    for _ in range(3):
+        for scene, imp in runs:
+            imp.step(scene.integrator.dt)
+    a, b = (gather_by_id(imp.particles, MPI.COMM_SELF) for _, imp in runs)
+    assert np.abs(a["x"] - b["x"]).max() < 1e-6 * runs[0][0].domain.dx
+    for _, imp in runs:
+        imp.destroy()
 
 
 @pytest.mark.mpi
