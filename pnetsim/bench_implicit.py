@@ -194,7 +194,8 @@ def _worker(
     if comm.rank == 0:
         newton = max(s["newton"], 1)
         print(
-            json.dumps(
+            RECORD_PREFIX
+            + json.dumps(
                 {
                     "case": case,
                     "ranks": comm.size,
@@ -224,6 +225,10 @@ def _worker(
     grid.destroy()
 
 
+#: Marks the worker's one result line among whatever else PETSc options make it print.
+RECORD_PREFIX = "pnetsim-bench-record: "
+
+
 def _launch(case: str, ranks: int, steps, energy, sets, petsc_args: list[str]) -> dict:
     mpiexec = shutil.which("mpiexec") or "mpiexec"
     cmd = [mpiexec, "--oversubscribe", "-n", str(ranks), sys.executable, "-m",
@@ -238,9 +243,23 @@ def _launch(case: str, ranks: int, steps, energy, sets, petsc_args: list[str]) -
     env = dict(os.environ, OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1",
                OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")  # fmt: skip
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if res.returncode != 0:
+    record, solver_output = split_worker_output(res.stdout)
+    if res.returncode != 0 or record is None:
         raise RuntimeError(f"benchmark command failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    record["solver_output"] = solver_output
+    return record
+
+
+def split_worker_output(stdout: str) -> tuple[dict | None, str]:
+    """A worker's record (the line marked ``RECORD_PREFIX``) and everything else it printed:
+    what PETSc options such as ``-log_view`` or ``-snes_monitor`` asked for."""
+    record, rest = None, []
+    for line in stdout.splitlines():
+        if line.startswith(RECORD_PREFIX):
+            record = json.loads(line.removeprefix(RECORD_PREFIX))
+        else:
+            rest.append(line)
+    return record, "\n".join(rest).strip("\n")
 
 
 def run_implicit_benchmark(
@@ -254,6 +273,9 @@ def run_implicit_benchmark(
     """Run the workers and print the table (and the stage split). Returns the records."""
     petsc_args, sets = petsc_args or [], sets or []
     records = [_launch(case, ranks, steps, energy, sets, petsc_args) for case in cases]
+    for r in records:  # e.g. -log_view: before the table, so the table stays last
+        if r["solver_output"]:
+            print(f"==== {r['case']}: output of the PETSc options ====\n{r['solver_output']}\n")
     print(
         f"implicit vs explicit, {ranks} rank(s); energy {energy or 'as in the scene'}; "
         f"[integrator] {' '.join(sets) or '(defaults)'}; "

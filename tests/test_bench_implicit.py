@@ -2,7 +2,7 @@
 
 import pytest
 
-from pnetsim.bench_implicit import ROOT, SCENES, _load
+from pnetsim.bench_implicit import RECORD_PREFIX, ROOT, SCENES, _load, split_worker_output
 
 
 @pytest.mark.parametrize("case", sorted(SCENES))
@@ -24,3 +24,14 @@ def test_a_body_resting_on_the_floor_stays_on_it_at_another_dx(dx_factor):
     assert body.upper[-1] - body.lower[-1] == pytest.approx(
         base_body.upper[-1] - base_body.lower[-1]
     )
+
+
+def test_the_worker_record_is_found_among_what_petsc_options_print():
+    """-log_view prints after the record: the record is the marked line, the rest is kept."""
+    out = (
+        f'  0 SNES Function norm 1.0\n{RECORD_PREFIX}{{"K": 3.5}}\n---- PETSc Performance Summary\n'
+    )
+    record, rest = split_worker_output(out)
+    assert record == {"K": 3.5}
+    assert rest == "  0 SNES Function norm 1.0\n---- PETSc Performance Summary"
+    assert split_worker_output("no record here")[0] is None
