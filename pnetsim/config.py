@@ -188,11 +188,11 @@ class IntegratorConfig:
     """Implicit: relative velocity tolerance of the Newton solve and of the F₀ fixed-point
     loop. A solve or loop has converged when no nodal change (``criterion``) exceeds
     ``tolerance · U`` in an iteration, U = max(max_i |v_i^n + Δt g|, |g| Δt) (m/s)."""
-    criterion: Literal["velocity", "momentum"] = "momentum"
+    criterion: Literal["velocity", "volume"] = "volume"
     """Implicit: what ``tolerance`` bounds: every node's velocity change (``velocity``), or
-    its momentum change over the heaviest node's mass, max_i (m_i/m_max)|Δv_i|
-    (``momentum``, the default: nodes of little mass, at free surfaces, count in proportion;
-    runs/validation/README.md)."""
+    that change weighted by the share of the node's cell that material fills,
+    max_i φ_i |Δv_i| with φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) (``volume``, the default: nodes
+    at free surfaces and stencil edges count in proportion; runs/validation/README.md)."""
     max_fixed_point_iterations: int = 50
     """Implicit: cap on F₀ iterations per step; a step that hits it is retried with Δt/2."""
     max_cutbacks: int = 4
@@ -435,7 +435,7 @@ def scene_from_dict(data: dict[str, Any], source: str = "", base_dir: Path | Non
         on_cfl_violation=it.string("on_cfl_violation", "error", ("error", "substep")),  # type: ignore[arg-type]
         gravity=it.vector("gravity", dim, [0.0] * (dim - 1) + [-9.81]),
         tolerance=it.number("tolerance", 1e-2, positive=True),
-        criterion=it.string("criterion", "momentum", ("velocity", "momentum")),  # type: ignore[arg-type]
+        criterion=it.string("criterion", "volume", ("velocity", "volume")),  # type: ignore[arg-type]
         max_fixed_point_iterations=it.integer("max_fixed_point_iterations", 50, minimum=1),
         max_cutbacks=it.integer("max_cutbacks", 4, minimum=0),
         anderson_depth=it.integer("anderson_depth", 5, minimum=0),

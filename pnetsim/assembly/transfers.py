@@ -209,6 +209,40 @@ def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
                 F[q, a, b] = acc
 
 
+@nb.njit(cache=True)
+def _p2g_scalar_2d(x, values, inv_dx, origin, grid_s):
+    wx, wy, dwx, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for q in range(x.shape[0]):
+        ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
+        oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
+        for j in range(3):
+            swy = values[q] * wy[j]
+            for i in range(3):
+                grid_s[oy + j, ox + i] += swy * wx[i]
+
+
+@nb.njit(cache=True)
+def _p2g_scalar_3d(x, values, inv_dx, origin, grid_s):
+    wx, wy, wz = np.empty(3), np.empty(3), np.empty(3)
+    dwx, dwy, dwz = np.empty(3), np.empty(3), np.empty(3)
+    for q in range(x.shape[0]):
+        ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
+        oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
+        oz = axis_weights(x[q, 2], inv_dx, wz, dwz)[0] - origin[2]
+        for k in range(3):
+            for j in range(3):
+                swyz = values[q] * wy[j] * wz[k]
+                for i in range(3):
+                    grid_s[oz + k, oy + j, ox + i] += swyz * wx[i]
+
+
+def p2g_scalar(
+    x: np.ndarray, values: np.ndarray, inv_dx: float, origin: np.ndarray, grid_s: np.ndarray
+) -> None:
+    """grid_s[i] += Σ_q w_iq values_q (e.g. the nodal volume Σ_q w_iq V⁰_q)."""
+    (_p2g_scalar_2d if x.shape[1] == 2 else _p2g_scalar_3d)(x, values, inv_dx, origin, grid_s)
+
+
 def p2g(
     x: np.ndarray,
     v: np.ndarray,

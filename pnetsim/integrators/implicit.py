@@ -17,14 +17,14 @@ Plastic materials use the relaxed energy Ψ(F; F₀, h) (``energy.RelaxedEnergy`
 
     F₀ ← F(v^j),  h ← h(Z(F₀)),  v^{j+1} = argmin E(v; F₀, h)
 
-repeats until no nodal momentum changes by more than ``tolerance · U · m_max`` in an iteration
-(``[integrator]``; ``max_i (m_i/m_max)|Δv_i| ≤ tolerance · U``, m_max the heaviest node's
-mass, U = max(max_i |v*_i|, |g| Δt); ``criterion = "velocity"``: max_i |Δv_i|). Newton
-stops on the same criterion (or PETSc's rtol/atol
-on ‖∇E‖, or its max_it). Walls: sticky and slip components are held at zero (identity rows);
-separating walls are an active set, updated between solves: a component moving into its wall
-is held, a held one whose reaction pulls away from the wall (∂E/∂v_n of the allowed sign) is
-released. Wall friction is applied to the solved velocities, as in the explicit step.
+repeats until max_i φ_i |Δv_i| ≤ ``tolerance · U`` in an iteration (``[integrator]``), with
+φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) the share of node i's cell that material fills and
+U = max(max_i |v*_i|, |g| Δt) (``criterion = "velocity"``: φ_i = 1). Newton stops on the same
+criterion (or PETSc's rtol/atol on ‖∇E‖, or its max_it). Walls: sticky and slip components
+are held at zero (identity rows); separating walls are an active set, updated between solves:
+a component moving into its wall is held, a held one whose reaction pulls away from the wall
+(∂E/∂v_n of the allowed sign) is released. Wall friction is applied to the solved velocities,
+as in the explicit step.
 
 Faults: a diverged SNES, a NaN, or a fixed-point loop at its cap retries the step as two steps
 of Δt/2 (nested up to ``max_cutbacks``); every retry is logged on rank 0; a step that cannot
@@ -43,6 +43,7 @@ from petsc4py import PETSc
 
 from pnetsim import log
 from pnetsim.assembly.system import ActiveSystem
+from pnetsim.assembly.transfers import p2g_scalar
 from pnetsim.boundary import Walls
 from pnetsim.config import EnergyConfig, IntegratorConfig, Scene
 from pnetsim.constitutive.model import ConstitutiveModel
@@ -165,6 +166,7 @@ class ImplicitIntegrator(ParticleGridStages):
         )
         self.relaxed = any(e.relaxed for e in self.energies)
         self._anderson = Anderson(self.settings.anderson_depth, grid.comm)
+        self._vol, self._vol_local = grid.create_global(scalar=True), grid.create_local(scalar=True)
         self._one_newton = False
         self.system = ActiveSystem(grid)
         self.potential = IncrementalPotential(grid, self.system, self.energies)
@@ -307,10 +309,7 @@ class ImplicitIntegrator(ParticleGridStages):
         v_star = mom / sys.dof_mass + np.tile(dt * self.gravity, sys.n_local)
         scale = max(_global_max_abs(v_star, self.grid.comm), np.linalg.norm(self.gravity) * dt)
         self._vtol = self.settings.tolerance * max(scale, 1e-12)
-        self._weight, self._norm_name = None, ""
-        if self.settings.criterion == "momentum":
-            self._norm_name = "(m/m_max)"
-            self._weight = sys.dof_mass / max(_global_max_abs(sys.dof_mass, self.grid.comm), 1e-300)
+        self._weight = self._fill_fractions() if self.settings.criterion == "volume" else None
         self._sign = self._wall_sign[sys.owned_nodes].ravel()
         self._wall_held = self._wall_fixed[sys.owned_nodes].ravel()
         self._held = self._wall_held | (self._sign * v_star > 0)
@@ -319,9 +318,22 @@ class ImplicitIntegrator(ParticleGridStages):
         x[self._held] = 0.0
         return v_star
 
+    def _fill_fractions(self) -> np.ndarray:
+        """φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) per active DOF: the share of node i's cell that
+        material fills (partition of unity: 1 inside a body at its reference volume). Collective."""
+        p, grid = self.particles, self.grid
+        self._vol_local.zeroEntries()
+        p2g_scalar(
+            p.x, p.vol0, grid.inv_dx, self._ghost_origin, grid.local_view(self._vol_local, 1)
+        )
+        self._vol.zeroEntries()
+        grid.scalar_da.localToGlobal(self._vol_local, self._vol, addv=PETSc.InsertMode.ADD)
+        volume = self._vol.getArray(readonly=True)[self.system.owned_nodes]
+        return np.repeat(np.minimum(volume / grid.dx**grid.dim, 1.0), grid.dim)
+
     def _change(self, x: np.ndarray, previous: np.ndarray) -> float:
         """The largest nodal change between two velocity iterates that ``tolerance`` bounds:
-        |Δv_i| (``criterion = "velocity"``) or (m_i/m_max)|Δv_i| (``"momentum"``). Collective."""
+        |Δv_i| (``criterion = "velocity"``) or φ_i |Δv_i| (``"volume"``). Collective."""
         dx = x - previous
         return _global_max_abs(dx if self._weight is None else self._weight * dx, self.grid.comm)
 
@@ -333,7 +345,8 @@ class ImplicitIntegrator(ParticleGridStages):
         total = self.grid.comm.allreduce(x.size)
         if self.grid.comm.rank == 0:
             print(
-                f"  F0 iteration {self.stats['fixed_point']}: max {self._norm_name}|dv| = "
+                f"  F0 iteration {self.stats['fixed_point']}: "
+                f"max {'phi ' if self._weight is not None else ''}|dv| = "
                 f"{change:.3e} m/s (tolerance {self._vtol:.3e}; {above} of {total} DOFs above)"
                 f"{', walls changed' if moved_walls else ''}",
                 flush=True,
@@ -399,7 +412,7 @@ class ImplicitIntegrator(ParticleGridStages):
         else:
             raise StepFailure(
                 f"the F0 fixed-point loop reached its cap of {cap} iterations "
-                f"(last {'mass-weighted ' if self._weight is not None else ''}velocity change "
+                f"(last {'volume-weighted ' if self._weight is not None else ''}velocity change "
                 f"{last_change:.3g} m/s, tolerance {self._vtol:.3g} m/s)"
                 if self.relaxed
                 else f"the separating-wall active set did not settle in {cap} solves"
@@ -477,6 +490,8 @@ class ImplicitIntegrator(ParticleGridStages):
         return text
 
     def destroy(self) -> None:
+        self._vol.destroy()
+        self._vol_local.destroy()
         for obj in (self._X, self._G):
             if obj is not None:
                 obj.destroy()

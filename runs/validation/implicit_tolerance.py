@@ -52,7 +52,7 @@ def main() -> None:
     ap.add_argument("--end", type=float, default=0.3, help="simulated seconds")
     ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
-    ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "momentum"')
+    ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "volume"')
     ap.add_argument("--energy", choices=("elastic", "condensed", "scene"), default="elastic")
     args = ap.parse_args()
     import numpy as np

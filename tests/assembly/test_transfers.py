@@ -118,3 +118,17 @@ def test_ghost_origin_shifts_indexing():
     p2g(x, v, C, m, vol, np.zeros((len(m), 2, 2)), 0.0, 1 / DX, np.array([3, 2]), sub_m, sub_p)
     np.testing.assert_array_equal(sub_m, gm[2:, 3:])
     np.testing.assert_array_equal(sub_p, gp[2:, 3:])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_scalar_p2g_spreads_each_value_with_the_mass_weights(dim):
+    """p2g_scalar of the particle masses is p2g's nodal mass: the same weights w_iq."""
+    from pnetsim.assembly.transfers import p2g_scalar
+
+    x, v, C, m, vol = _particles(dim)
+    grid_m, grid_p, origin = _grids(dim)
+    p2g(x, v, C, m, vol, np.zeros((len(m), dim, dim)), 0.0, 1.0 / DX, origin, grid_m, grid_p)
+    grid_s = np.zeros_like(grid_m)
+    p2g_scalar(x, m, 1.0 / DX, origin, grid_s)
+    assert np.allclose(grid_s, grid_m, rtol=1e-13, atol=0.0)
+    assert np.isclose(grid_s.sum(), m.sum(), rtol=1e-13)

@@ -414,23 +414,24 @@ def test_designs_reach_the_same_step(nesting, anderson):
 
 
 @pytest.mark.mpi
-def test_the_momentum_criterion_weighs_each_node_change_by_its_mass_over_the_heaviest():
-    """criterion = "momentum": a change of 1 m/s at the globally lightest DOF counts as
-    m_light/m_max, at the heaviest as 1 (the mass maximum is global: 2 ranks)."""
+def test_the_volume_criterion_weighs_each_node_change_by_the_share_of_its_cell_filled():
+    """criterion = "volume": a change of 1 m/s at DOF i counts as φ_i = min(1, V_i/Δx^d). With
+    one material V_i = m_i/ρ, so the globally lightest DOF (2 ranks) counts m_i/(ρΔx^d) and
+    the heaviest, inside the column, 1."""
     comm = MPI.COMM_WORLD
-    scene, imp = build(_column(criterion="momentum"), comm=comm)
+    scene, imp = build(_column(criterion="volume"), comm=comm)
     imp.step(scene.integrator.dt)  # numbers the DOFs and sets the weights
-    m = imp.system.dof_mass
+    m, full = imp.system.dof_mass, SAND["rho"] * scene.domain.dx**2
     lo = comm.allreduce((float(m.min(initial=np.inf)), comm.rank), op=MPI.MINLOC)
     hi = comm.allreduce((float(m.max(initial=0.0)), comm.rank), op=MPI.MAXLOC)
     x = np.zeros_like(m)
-    for (mass, owner), expect in ((lo, lo[0] / hi[0]), (hi, 1.0)):
+    for mass, owner in (lo, hi):
         dv = x.copy()
         if comm.rank == owner:
             dv[np.flatnonzero(m == mass)[0]] = 1.0
-        change = imp._change(dv, x)
-        assert_all_ranks(np.isclose(change, expect, rtol=1e-12), f"{change} vs {expect}")
-    assert lo[0] / hi[0] < 0.1  # the column's edges have light nodes: the test discriminates
+        change, expect = imp._change(dv, x), min(1.0, mass / full)
+        assert_all_ranks(np.isclose(change, expect, rtol=1e-9), f"{change} vs {expect}")
+    assert lo[0] / full < 0.1 <= 1.0 <= hi[0] / full  # both ends of the range are tested
     imp.settings = replace(imp.settings, criterion="velocity")
     imp._predict(scene.integrator.dt)
     dv = x.copy()
@@ -440,12 +441,12 @@ def test_the_momentum_criterion_weighs_each_node_change_by_its_mass_over_the_hea
     imp.destroy()
 
 
-def test_the_momentum_criterion_reaches_the_same_step_when_tight():
+def test_the_volume_criterion_reaches_the_same_step_when_tight():
     """Both criteria bound the same fixed point: at a tight tolerance they agree."""
     runs = [
         build(_column(tolerance=1e-9, criterion=c, max_fixed_point_iterations=400),
               comm=MPI.COMM_SELF)
-        for c in ("velocity", "momentum")
+        for c in ("velocity", "volume")
     ]  # fmt: skip
     for _ in range(3):
         for scene, imp in runs:
