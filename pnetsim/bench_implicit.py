@@ -198,6 +198,7 @@ def _worker(
             + json.dumps(
                 {
                     "case": case,
+                    "steps": n_implicit,
                     "ranks": comm.size,
                     "particles": n_total,
                     "dofs": implicit.system.n_nodes * grid.dim,
@@ -281,14 +282,15 @@ def run_implicit_benchmark(
         f"[integrator] {' '.join(sets) or '(defaults)'}; "
         f"options: {' '.join(petsc_args) or '(defaults)'}"
     )
-    head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'dt_imp':>8}{'dt_exp':>10}{'t_imp ms':>9}"
-            f"{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'nt/fp':>6}{'ksp/nt':>7}"
-            f"{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}")  # fmt: skip
+    head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
+            f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'nt/fp':>6}"
+            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}")  # fmt: skip
     print(head)
     for r in records:
         contraction = f"{r['contraction']:.2f}" if r["contraction"] is not None else "-"
         print(
-            f"{r['case']:<14}{r['particles']:>9}{r['dofs']:>7}{r['dt_implicit']:>8.0e}"
+            f"{r['case']:<14}{r['particles']:>9}{r['dofs']:>7}{r['steps']:>6}"
+            f"{r['dt_implicit']:>8.0e}"
             f"{r['dt_explicit']:>10.2e}{1e3 * r['t_implicit']:>9.1f}{1e3 * r['t_explicit']:>9.2f}"
             f"{r['K']:>7.1f}{r['speed_ratio']:>7.2f}{r['fixed_point']:>6.1f}"
             f"{r['newton_per_solve']:>6.1f}{r['ksp_per_newton']:>7.1f}"
