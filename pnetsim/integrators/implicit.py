@@ -331,17 +331,22 @@ class ImplicitIntegrator(ParticleGridStages):
         volume = self._vol.getArray(readonly=True)[self.system.owned_nodes]
         return np.repeat(np.minimum(volume / grid.dx**grid.dim, 1.0), grid.dim)
 
+    def _weighted(self, x: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """Per DOF, the change that ``tolerance`` bounds: |Δv_i| (``criterion = "velocity"``)
+        or φ_i |Δv_i| (``"volume"``)."""
+        dx = np.abs(x - previous)
+        return dx if self._weight is None else self._weight * dx
+
     def _change(self, x: np.ndarray, previous: np.ndarray) -> float:
-        """The largest nodal change between two velocity iterates that ``tolerance`` bounds:
-        |Δv_i| (``criterion = "velocity"``) or φ_i |Δv_i| (``"volume"``). Collective."""
-        dx = x - previous
-        return _global_max_abs(dx if self._weight is None else self._weight * dx, self.grid.comm)
+        """The largest weighted nodal change between two velocity iterates. Collective."""
+        return _global_max_abs(self._weighted(x, previous), self.grid.comm)
 
     def _print_iteration(self, x, start, change: float, moved_walls: bool) -> None:
         """``-pnetsim_fixed_point_monitor``: the iteration's change and how many DOFs exceed
         the tolerance. Collective."""
-        dx = np.abs(x - start) if self._weight is None else self._weight * np.abs(x - start)
-        above = self.grid.comm.allreduce(int(np.count_nonzero(dx > self._vtol)))
+        above = self.grid.comm.allreduce(
+            int(np.count_nonzero(self._weighted(x, start) > self._vtol))
+        )
         total = self.grid.comm.allreduce(x.size)
         if self.grid.comm.rank == 0:
             print(

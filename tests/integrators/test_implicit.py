@@ -441,6 +441,31 @@ def test_the_volume_criterion_weighs_each_node_change_by_the_share_of_its_cell_f
     imp.destroy()
 
 
+def test_the_fixed_point_monitor_prints_each_iteration_and_the_dofs_above_tolerance(capsys):
+    """-pnetsim_fixed_point_monitor: one line per F₀ iteration with the weighted change, the
+    tolerance and how many DOFs exceed it; the last line of a step is below the tolerance."""
+    import re
+
+    from petsc4py import PETSc
+
+    opts = PETSc.Options()
+    opts.setValue("pnetsim_fixed_point_monitor", True)
+    try:
+        scene, imp = build(_column(), comm=MPI.COMM_SELF)
+    finally:
+        opts.delValue("pnetsim_fixed_point_monitor")
+    imp.step(scene.integrator.dt)
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "F0 iteration" in ln]
+    assert len(lines) == imp.stats["fixed_point"] >= 2
+    pattern = r"max phi \|dv\| = (\S+) m/s \(tolerance (\S+); (\d+) of (\d+) DOFs above\)"
+    parsed = [re.search(pattern, ln) for ln in lines]
+    assert all(parsed), lines
+    change, tol, above, total = (float(g) for g in parsed[-1].groups())
+    assert change <= tol and above == 0 and total == imp.system.n_nodes * 2
+    assert float(parsed[0].group(3)) > 0  # the first iteration moves the column
+    imp.destroy()
+
+
 def test_the_volume_criterion_reaches_the_same_step_when_tight():
     """Both criteria bound the same fixed point: at a tight tolerance they agree."""
     runs = [
