@@ -347,7 +347,7 @@ class ImplicitIntegrator(ParticleGridStages):
         above = self.grid.comm.allreduce(
             int(np.count_nonzero(self._weighted(x, start) > self._vtol))
         )
-        total = self.grid.comm.allreduce(x.size)
+        total = self.system.n_nodes * self.grid.dim  # the global DOF count, already known
         if self.grid.comm.rank == 0:
             print(
                 f"  F0 iteration {self.stats['fixed_point']}: "
