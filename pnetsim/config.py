@@ -193,6 +193,11 @@ class IntegratorConfig:
     that change weighted by the share of the node's cell that material fills,
     max_i φ_i |Δv_i| with φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) (``volume``, the default: nodes
     at free surfaces and stencil edges count in proportion; runs/validation/README.md)."""
+    initial_guess: Literal["previous", "inertial"] = "previous"
+    """Implicit: where Newton starts. ``inertial``: v*_i = v_i^n + Δt g. ``previous`` (the
+    default): v*_i + Δt ā_i, with ā_i the mass-weighted P2G of the acceleration each particle
+    took from internal and wall forces in its last implicit step (``ParticleSet.accel``), so a
+    steadily loaded or flowing body starts next to its solution."""
     max_fixed_point_iterations: int = 50
     """Implicit: cap on F₀ iterations per step; a step that hits it is retried with Δt/2."""
     max_cutbacks: int = 4
@@ -436,6 +441,7 @@ def scene_from_dict(data: dict[str, Any], source: str = "", base_dir: Path | Non
         gravity=it.vector("gravity", dim, [0.0] * (dim - 1) + [-9.81]),
         tolerance=it.number("tolerance", 1e-2, positive=True),
         criterion=it.string("criterion", "volume", ("velocity", "volume")),  # type: ignore[arg-type]
+        initial_guess=it.string("initial_guess", "previous", ("previous", "inertial")),  # type: ignore[arg-type]
         max_fixed_point_iterations=it.integer("max_fixed_point_iterations", 50, minimum=1),
         max_cutbacks=it.integer("max_cutbacks", 4, minimum=0),
         anderson_depth=it.integer("anderson_depth", 5, minimum=0),

@@ -31,6 +31,10 @@ class ParticleSet:
         F: ``(N, d, d)`` elastic deformation gradient F^E.
         tau: ``(N, d, d)`` Kirchhoff stress τ(F^E), left by the return mapping for the next P2G.
         state: ``(N, len(STATE_FIELDS))`` hardening state (see ``constitutive.model``).
+        accel: ``(N, d)`` the last implicit step's acceleration from internal and wall forces,
+            Σ_i w_iq (v_i^{n+1} − v*_i) / Δt (gravity excluded): the next implicit step's
+            initial guess (``[integrator] initial_guess``). Zero at sampling and in explicit
+            runs.
     """
 
     id: np.ndarray
@@ -43,6 +47,7 @@ class ParticleSet:
     F: np.ndarray
     tau: np.ndarray
     state: np.ndarray
+    accel: np.ndarray
 
     @classmethod
     def empty(cls, dim: int, n: int = 0) -> ParticleSet:
@@ -60,6 +65,7 @@ class ParticleSet:
             F=F,
             tau=np.zeros((n, dim, dim)),
             state=np.zeros((n, len(STATE_FIELDS))),
+            accel=np.zeros((n, dim)),
         )
 
     @staticmethod

@@ -51,6 +51,7 @@ def _with(path: str, value, dim: int = 2) -> dict:
         ("integrator.type", "rk4", "integrator.type", "must be one of explicit, implicit"),
         ("integrator.cfl", 2.0, "integrator.cfl", "must be ≤ 1"),
         ("integrator.criterion", "energy", "integrator.criterion", "must be one of velocity"),
+        ("integrator.initial_guess", "zero", "integrator.initial_guess", "must be one of previous"),
         ("time.end", 0.0, "time.end", "must be > 0"),
         ("output.checkpoint_every", 0, "output.checkpoint_every", "must be ≥ 1"),
         ("materials.soft.nu", 0.5, "materials.soft.nu", ""),

@@ -210,37 +210,66 @@ def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
 
 
 @nb.njit(cache=True)
-def _p2g_scalar_2d(x, values, inv_dx, origin, grid_s):
+def _weighted_2d(x, values, grid_s, inv_dx, origin, to_grid):
+    """to_grid: grid_s[i] += Σ_q w_iq values_q; else values_q = Σ_i w_iq grid_s[i]."""
     wx, wy, dwx, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    k = values.shape[1]
     for q in range(x.shape[0]):
         ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
         oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
+        if not to_grid:
+            values[q, :] = 0.0
         for j in range(3):
-            swy = values[q] * wy[j]
             for i in range(3):
-                grid_s[oy + j, ox + i] += swy * wx[i]
+                w = wx[i] * wy[j]
+                for c in range(k):
+                    if to_grid:
+                        grid_s[oy + j, ox + i, c] += w * values[q, c]
+                    else:
+                        values[q, c] += w * grid_s[oy + j, ox + i, c]
 
 
 @nb.njit(cache=True)
-def _p2g_scalar_3d(x, values, inv_dx, origin, grid_s):
+def _weighted_3d(x, values, grid_s, inv_dx, origin, to_grid):
+    """``_weighted_2d`` in 3D."""
     wx, wy, wz = np.empty(3), np.empty(3), np.empty(3)
     dwx, dwy, dwz = np.empty(3), np.empty(3), np.empty(3)
+    k = values.shape[1]
     for q in range(x.shape[0]):
         ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
         oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
         oz = axis_weights(x[q, 2], inv_dx, wz, dwz)[0] - origin[2]
-        for k in range(3):
+        if not to_grid:
+            values[q, :] = 0.0
+        for kk in range(3):
             for j in range(3):
-                swyz = values[q] * wy[j] * wz[k]
+                wyz = wy[j] * wz[kk]
                 for i in range(3):
-                    grid_s[oz + k, oy + j, ox + i] += swyz * wx[i]
+                    w = wx[i] * wyz
+                    for c in range(k):
+                        if to_grid:
+                            grid_s[oz + kk, oy + j, ox + i, c] += w * values[q, c]
+                        else:
+                            values[q, c] += w * grid_s[oz + kk, oy + j, ox + i, c]
 
 
-def p2g_scalar(
+def p2g_values(
     x: np.ndarray, values: np.ndarray, inv_dx: float, origin: np.ndarray, grid_s: np.ndarray
 ) -> None:
-    """grid_s[i] += Σ_q w_iq values_q (e.g. the nodal volume Σ_q w_iq V⁰_q)."""
-    (_p2g_scalar_2d if x.shape[1] == 2 else _p2g_scalar_3d)(x, values, inv_dx, origin, grid_s)
+    """grid_s[i] += Σ_q w_iq values_q: the B-spline splat of any per-particle quantity, e.g.
+    the nodal volume Σ_q w_iq V⁰_q (``values`` ``(N,)``, ``grid_s`` one value per node) or a
+    momentum Σ_q w_iq m_q u_q (``(N, k)``, ``grid_s`` ``[(z,) y, x, k]``)."""
+    if values.ndim == 1:
+        values, grid_s = values[:, None], grid_s[..., None]
+    (_weighted_2d if x.shape[1] == 2 else _weighted_3d)(x, values, grid_s, inv_dx, origin, True)
+
+
+def interpolate(
+    grid_v: np.ndarray, inv_dx: float, origin: np.ndarray, x: np.ndarray, out: np.ndarray
+) -> None:
+    """out_q = Σ_i w_iq grid_v_i (``grid_v`` ``[(z,) y, x, k]``, ``out`` ``(N, k)``): a grid
+    field at the particles, with the weights of G2P and nothing else."""
+    (_weighted_2d if x.shape[1] == 2 else _weighted_3d)(x, out, grid_v, inv_dx, origin, False)
 
 
 def p2g(

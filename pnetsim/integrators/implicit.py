@@ -43,7 +43,7 @@ from petsc4py import PETSc
 
 from pnetsim import log
 from pnetsim.assembly.system import ActiveSystem
-from pnetsim.assembly.transfers import p2g_scalar
+from pnetsim.assembly.transfers import interpolate, p2g_values
 from pnetsim.boundary import Walls
 from pnetsim.config import EnergyConfig, IntegratorConfig, Scene
 from pnetsim.constitutive.model import ConstitutiveModel
@@ -167,6 +167,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self.relaxed = any(e.relaxed for e in self.energies)
         self._anderson = Anderson(self.settings.anderson_depth, grid.comm)
         self._vol, self._vol_local = grid.create_global(scalar=True), grid.create_local(scalar=True)
+        self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
         self.system = ActiveSystem(grid)
         self.potential = IncrementalPotential(grid, self.system, self.energies)
@@ -294,8 +295,9 @@ class ImplicitIntegrator(ParticleGridStages):
 
     # ------------------------------------------------------------------------------ stages
     def _predict(self, dt: float) -> np.ndarray:
-        """Number the active DOFs; v* = v^n + Δt g there; the initial guess and constraints;
-        the light nodes' velocity, which the solve keeps at their v*."""
+        """Number the active DOFs; v* = v^n + Δt g there; the initial guess (v*, or v* + Δt ā
+        with ``initial_guess = "previous"``) and constraints; the light nodes' velocity, which
+        the solve keeps at their v*."""
         sys, d = self.system, self.grid.dim
         if sys.update(self._mass) or self._X is None:
             self._attach_system()
@@ -315,15 +317,42 @@ class ImplicitIntegrator(ParticleGridStages):
         self._held = self._wall_held | (self._sign * v_star > 0)
         x = self._X.getArray()
         x[:] = v_star
+        if self.settings.initial_guess == "previous":
+            x += dt * self._previous_acceleration()
         x[self._held] = 0.0
         return v_star
+
+    def _previous_acceleration(self) -> np.ndarray:
+        """ā_i = Σ_q w_iq m_q a_q / m_i per active DOF, a_q = ``particles.accel`` (the
+        acceleration each particle took from internal and wall forces in its last implicit
+        step). Collective."""
+        p, grid, sys = self.particles, self.grid, self.system
+        self._acc_local.zeroEntries()
+        p2g_values(
+            p.x, p.mass[:, None] * p.accel, grid.inv_dx, self._ghost_origin,
+            grid.local_view(self._acc_local),
+        )  # fmt: skip
+        self._acc.zeroEntries()
+        grid.da.localToGlobal(self._acc_local, self._acc, addv=PETSc.InsertMode.ADD)
+        momentum = np.empty(sys.n_local * grid.dim)
+        sys.from_grid(self._acc, momentum)
+        return momentum / sys.dof_mass
+
+    def _record_acceleration(self, v: np.ndarray, v_star: np.ndarray, dt: float) -> None:
+        """``particles.accel`` ← Σ_i w_iq (v_i − v*_i) / Δt over the active DOFs (zero on
+        light and empty nodes, which keep v*): the next step's ā. Collective."""
+        grid = self.grid
+        self.system.to_grid((v - v_star) / dt, self._acc)
+        grid.da.globalToLocal(self._acc, self._acc_local)
+        p = self.particles
+        interpolate(grid.local_view(self._acc_local), grid.inv_dx, self._ghost_origin, p.x, p.accel)
 
     def _fill_fractions(self) -> np.ndarray:
         """φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) per active DOF: the share of node i's cell that
         material fills (partition of unity: 1 inside a body at its reference volume). Collective."""
         p, grid = self.particles, self.grid
         self._vol_local.zeroEntries()
-        p2g_scalar(
+        p2g_values(
             p.x, p.vol0, grid.inv_dx, self._ghost_origin, grid.local_view(self._vol_local, 1)
         )
         self._vol.zeroEntries()
@@ -422,6 +451,8 @@ class ImplicitIntegrator(ParticleGridStages):
                 if self.relaxed
                 else f"the separating-wall active set did not settle in {cap} solves"
             )
+        if self.settings.initial_guess == "previous":
+            self._record_acceleration(x, v_star, dt)
         self.system.to_grid(self._X, self._mom, self._v_light)
         self.walls.apply(self.grid.global_view(self._mom))  # friction; constraints already hold
 
@@ -495,8 +526,8 @@ class ImplicitIntegrator(ParticleGridStages):
         return text
 
     def destroy(self) -> None:
-        self._vol.destroy()
-        self._vol_local.destroy()
+        for vec in (self._vol, self._vol_local, self._acc, self._acc_local):
+            vec.destroy()
         for obj in (self._X, self._G):
             if obj is not None:
                 obj.destroy()

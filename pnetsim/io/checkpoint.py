@@ -2,7 +2,7 @@
 
 Layout: root attributes are the caller's ``meta`` (step, time, next frame index, scene text,
 ...), stored verbatim; group ``particles`` holds one dataset per :class:`ParticleSet` field
-(``id, material, mass, vol0, x, v, C, F, tau, state``), rows ordered by id, and attributes
+(``id, material, mass, vol0, x, v, C, F, tau, state, accel``), rows ordered by id, and attributes
 ``n_total``, ``dim``, ``state_fields`` (the column names of ``state``) and ``format``.
 
 Atomicity: the file is written under a fresh temporary name next to ``path``, synced to disk,
@@ -44,6 +44,8 @@ from pnetsim.particles import ParticleSet
 
 FORMAT = "pnetsim-checkpoint-1"
 GROUP = "particles"
+#: Fields a checkpoint may lack (written before they existed); they restart at zero.
+OPTIONAL_FIELDS = ("accel",)
 
 
 def _specs(dim: int) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -60,6 +62,7 @@ def _specs(dim: int) -> dict[str, tuple[tuple[int, ...], type]]:
         "F": (mat, np.float64),
         "tau": (mat, np.float64),
         "state": ((len(STATE_FIELDS),), np.float64),
+        "accel": (vec, np.float64),
     }
 
 
@@ -176,7 +179,9 @@ def read_checkpoint(
         dim = int(g.attrs["dim"])
         stored = [clean_attr(s) for s in g.attrs["state_fields"]]
         columns = _state_columns(path, stored)
-        parts: dict[str, list[np.ndarray]] = {k: [g[k][0:0]] for k in ParticleSet.field_names()}
+        parts: dict[str, list[np.ndarray]] = {
+            k: [g[k][0:0]] for k in ParticleSet.field_names() if k in g or k not in OPTIONAL_FIELDS
+        }
         claims = np.zeros(3, np.int64)  # kept here; kept by no rank; kept by several ranks
         examples: list[int] = []
         for a in range(0, n_total, chunk):
@@ -206,6 +211,9 @@ def read_checkpoint(
     for j_file, j in enumerate(columns):
         state[:, j] = arrays["state"][:, j_file]
     arrays["state"] = state
+    for key in OPTIONAL_FIELDS:
+        if key not in arrays:
+            arrays[key] = np.zeros_like(arrays["x"])
     if arrays["x"].shape[1:] != (dim,):
         raise SimulationError(f"{path}: positions have shape {arrays['x'].shape}, dim is {dim}")
     return meta, ParticleSet(**arrays)

@@ -121,14 +121,43 @@ def test_ghost_origin_shifts_indexing():
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_scalar_p2g_spreads_each_value_with_the_mass_weights(dim):
-    """p2g_scalar of the particle masses is p2g's nodal mass: the same weights w_iq."""
-    from pnetsim.assembly.transfers import p2g_scalar
+def test_p2g_values_spreads_each_value_with_the_mass_weights(dim):
+    """p2g_values of the masses is p2g's nodal mass, of m_q u_q its momentum for C = 0."""
+    from pnetsim.assembly.transfers import p2g_values
 
     x, v, C, m, vol = _particles(dim)
     grid_m, grid_p, origin = _grids(dim)
-    p2g(x, v, C, m, vol, np.zeros((len(m), dim, dim)), 0.0, 1.0 / DX, origin, grid_m, grid_p)
+    p2g(x, v, 0 * C, m, vol, np.zeros((len(m), dim, dim)), 0.0, 1.0 / DX, origin, grid_m, grid_p)
     grid_s = np.zeros_like(grid_m)
-    p2g_scalar(x, m, 1.0 / DX, origin, grid_s)
+    p2g_values(x, m, 1.0 / DX, origin, grid_s)
     assert np.allclose(grid_s, grid_m, rtol=1e-13, atol=0.0)
     assert np.isclose(grid_s.sum(), m.sum(), rtol=1e-13)
+    grid_u = np.zeros_like(grid_p)
+    p2g_values(x, m[:, None] * v, 1.0 / DX, origin, grid_u)
+    assert np.allclose(grid_u, grid_p, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_interpolate_is_g2p_velocity_and_reproduces_affine_fields(dim):
+    """interpolate(u) = Σ_i w_iq u_i: g2p's velocity, and exact for u(x) = b + A x."""
+    from pnetsim.assembly.transfers import interpolate
+
+    x, v, C, _, _ = _particles(dim)
+    rng = np.random.default_rng(3)
+    A, b = rng.normal(size=(dim, dim)), rng.normal(size=dim)
+    grid_u = _node_positions(dim) @ A.T + b
+    out = np.empty((len(x), dim))
+    interpolate(grid_u, 1.0 / DX, np.zeros(dim, np.int64), x, out)
+    np.testing.assert_allclose(out, x @ A.T + b, rtol=1e-12, atol=1e-12)
+    g2p_v, g2p_x = np.empty_like(v), x.copy()
+    g2p(
+        grid_u,
+        1.0 / DX,
+        np.zeros(dim, np.int64),
+        0.0,
+        g2p_x,
+        g2p_v,
+        C.copy(),
+        np.tile(np.eye(dim), (len(x), 1, 1)),
+    )
+    np.testing.assert_allclose(out, g2p_v, rtol=1e-13, atol=1e-13)

@@ -67,7 +67,41 @@ def test_free_fall_is_exact(dim):
     assert_all_ranks(np.allclose(p["v"], np.asarray(v0) + n * dt * g, atol=1e-9), "velocity")
     assert_all_ranks(np.allclose(p["x"], expect_x, atol=1e-9), "position")
     assert_all_ranks(np.allclose(p["F"], np.eye(dim), atol=1e-9), "F stays I")
+    assert_all_ranks(np.allclose(p["accel"], 0.0, atol=1e-9), "no force but gravity")
     integ.destroy()
+
+
+@pytest.mark.mpi
+def test_a_resting_body_starts_each_step_at_its_solution_from_its_previous_acceleration():
+    """initial_guess = "previous": a block settled on a sticky floor carries the floor's push,
+    Σ_q m_q a_q = −M g, and each step starts at v* + Δt ā = its solution: one Newton step,
+    against three from v* (``inertial``), to the same positions. Across 2 ranks."""
+    comm = MPI.COMM_WORLD
+    runs = {}
+    for guess in ("previous", "inertial"):
+        data = scene_dict(
+            2,
+            materials={"m": dict(SOFT, E=1e5)},
+            boundary={"default": "separate", "y_min": "sticky"},
+            bodies=[_box(2, [0.3, 3 / 32], [0.6, 0.3])],  # across the 2-rank split
+            integrator={"dt": 2e-2, "type": "implicit", "initial_guess": guess},
+        )
+        scene, imp = build(data, comm=comm)
+        for _ in range(20):  # backward Euler damps the landing's oscillation
+            imp.step(scene.integrator.dt)
+        before = imp.stats["newton"]
+        for _ in range(5):
+            imp.step(scene.integrator.dt)
+        runs[guess] = (imp.stats["newton"] - before, gather_by_id(imp.particles, comm))
+        imp.destroy()
+    (newton, p), (newton_inertial, q) = runs["previous"], runs["inertial"]
+    g = np.asarray(scene.integrator.gravity)
+    push = (p["mass"][:, None] * p["accel"]).sum(0) / p["mass"].sum()
+    assert_all_ranks(np.allclose(push, -g, rtol=1e-5, atol=1e-5 * 9.81), f"mean accel {push}")
+    assert_all_ranks(newton == 5 and newton_inertial >= 10, f"{newton} vs {newton_inertial}")
+    err = np.abs(p["x"] - q["x"]).max()
+    assert_all_ranks(err < 1e-3 * scene.domain.dx, f"positions differ by {err}")
+    assert_all_ranks(np.array_equal(q["accel"], np.zeros_like(q["accel"])), "inertial: unused")
 
 
 @pytest.mark.mpi
@@ -495,6 +529,8 @@ def test_one_and_two_ranks_agree_to_the_solver_tolerance():
     a, b = gather_by_id(serial.particles, MPI.COMM_SELF), gather_by_id(par.particles, comm)
     err = np.abs(a["x"] - b["x"]).max()
     assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
+    err = np.abs(a["accel"] - b["accel"]).max() / np.abs(a["accel"]).max()
+    assert_all_ranks(err < 1e-5, f"relative accel difference {err}")  # the next initial guess
     assert_all_ranks(len(par.particles) > 0 or comm.size == 1, "every rank holds particles")
     serial.destroy()
     par.destroy()

@@ -32,6 +32,7 @@ def reference_particles(dim: int, n_total: int, seed: int = 0) -> ParticleSet:
     p.C[:] = rng.normal(size=(n_total, dim, dim))
     p.F[:] += 0.1 * rng.normal(size=(n_total, dim, dim))
     p.state[:] = rng.random((n_total, len(STATE_FIELDS)))
+    p.accel[:] = rng.normal(size=(n_total, dim))
     return p
 
 

@@ -56,6 +56,21 @@ def test_checkpoint_round_trip(tmp_path, dim, parallel):
     assert list(path.parent.iterdir()) == [path]  # no temporary left behind
 
 
+def test_checkpoint_without_accel_restarts_at_zero_acceleration(tmp_path):
+    """A checkpoint written before particles carried ``accel`` still reads; ``accel`` = 0."""
+    import h5py
+
+    full = reference_particles(2, 12)
+    path = tmp_path / "checkpoint.h5"
+    write_checkpoint(path, COMM, full, 12, META)
+    with h5py.File(path, "r+") as f:
+        del f[checkpoint.GROUP]["accel"]
+    _, got = read_checkpoint(path, COMM, everything)
+    assert np.array_equal(got.accel, np.zeros((12, 2)))
+    full.accel[:] = 0.0
+    assert_same_particles(got, full)
+
+
 def test_owns_must_keep_every_particle_once(tmp_path):
     full = reference_particles(2, 30)
     path = tmp_path / "checkpoint.h5"
