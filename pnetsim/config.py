@@ -197,7 +197,8 @@ class IntegratorConfig:
     """Implicit: where Newton starts. ``inertial``: v*_i = v_i^n + Δt g. ``previous`` (the
     default): v*_i + Δt ā_i, with ā_i the mass-weighted P2G of the acceleration each particle
     took from internal and wall forces in its last implicit step (``ParticleSet.accel``), so a
-    steadily loaded or flowing body starts next to its solution."""
+    steadily loaded or flowing body starts next to its solution. A step that fails from it is
+    retried from v* before Δt is cut."""
     max_fixed_point_iterations: int = 50
     """Implicit: cap on F₀ iterations per step; a step that hits it is retried with Δt/2."""
     max_cutbacks: int = 4

@@ -26,8 +26,13 @@ a component moving into its wall is held, a held one whose reaction pulls away f
 (∂E/∂v_n of the allowed sign) is released. Wall friction is applied to the solved velocities,
 as in the explicit step.
 
-Faults: a diverged SNES, a NaN, or a fixed-point loop at its cap retries the step as two steps
-of Δt/2 (nested up to ``max_cutbacks``); every retry is logged on rank 0; a step that cannot
+Newton starts from v* + Δt ā (``initial_guess = "previous"``): ā is the P2G of the
+acceleration each particle took from internal and wall forces in its last step
+(``particles.accel``), so a body resting or flowing steadily starts next to its solution.
+
+Faults: a diverged SNES, a NaN, or a fixed-point loop at its cap retries the step from v* (when
+it started from ā), then as two steps of Δt/2 from v* (nested up to ``max_cutbacks``); every
+retry is logged on rank 0; a step that cannot
 recover raises ``SimulationError`` naming the step and the cause. A failed step changes no
 particle: the particles move only after a converged solve.
 """
@@ -80,8 +85,10 @@ GAMG_SMOOTHER = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
 #: smoothed aggregation, rtol 1e-4) to 165/224/28 on metal2d/sand2d/snow2d with KSP_RTOL.
 GAMG_DEFAULTS = GAMG_SMOOTHER | {"pc_gamg_agg_nsmooths": "0"}
 #: CG's relative tolerance: inexact Newton steps (the velocity criterion, not the linear solve,
-#: decides when a step is done; Newton iterations per step did not grow).
-KSP_RTOL = 1e-2
+#: decides when a step is done). 1e-1 since Newton starts from the previous acceleration:
+#: Newton and F₀ iterations per step did not grow, CG iterations per Newton step halved
+#: (bench/README.md, "Where it stands now").
+KSP_RTOL = 1e-1
 
 
 def _default_options(prefix: str, values: dict[str, str]) -> None:
@@ -183,6 +190,7 @@ class ImplicitIntegrator(ParticleGridStages):
             "newton": 0,
             "ksp": 0,
             "cutbacks": 0,
+            "inertial_retries": 0,
             "robust_solves": 0,
         }
         self._reported = dict(self.stats)
@@ -294,10 +302,10 @@ class ImplicitIntegrator(ParticleGridStages):
         return ksp
 
     # ------------------------------------------------------------------------------ stages
-    def _predict(self, dt: float) -> np.ndarray:
+    def _predict(self, dt: float, guess: str) -> np.ndarray:
         """Number the active DOFs; v* = v^n + Δt g there; the initial guess (v*, or v* + Δt ā
-        with ``initial_guess = "previous"``) and constraints; the light nodes' velocity, which
-        the solve keeps at their v*."""
+        for ``guess = "previous"``) and constraints; the light nodes' velocity, which the solve
+        keeps at their v*."""
         sys, d = self.system, self.grid.dim
         if sys.update(self._mass) or self._X is None:
             self._attach_system()
@@ -317,7 +325,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self._held = self._wall_held | (self._sign * v_star > 0)
         x = self._X.getArray()
         x[:] = v_star
-        if self.settings.initial_guess == "previous":
+        if guess == "previous":
             x += dt * self._previous_acceleration()
         x[self._held] = 0.0
         return v_star
@@ -404,15 +412,29 @@ class ImplicitIntegrator(ParticleGridStages):
             return True
         return False
 
-    def _solve(self, dt: float) -> None:
+    def _start_lower(self, v_star: np.ndarray) -> None:
+        """Without an F₀ loop E is one function for the whole step: start Newton from whichever
+        of v* + Δt ā and v* has the lower E (a stiff body's ā flips sign as it rings: metal2d
+        at E = 1e10 took 3× the Newton steps from ā alone). Collective."""
+        x = self._X.getArray()
+        extrapolated = x.copy()
+        e_extrapolated = self.potential.objective(self.snes, self._X)
+        x[:] = v_star
+        x[self._held] = 0.0
+        if e_extrapolated < self.potential.objective(self.snes, self._X):
+            x[:] = extrapolated
+
+    def _solve(self, dt: float, guess: str) -> None:
         """Minimize E inside the F₀ loop; leave the solved velocities in ``self._mom``.
 
         Each F₀ iteration is one full SNES solve (``nesting = "solve"``) or one Newton step
         (``"newton"``); its result Φ(v_j) is mixed with earlier ones (``anderson_depth``)."""
-        v_star = self._predict(dt)
+        v_star = self._predict(dt, guess)
         self.potential.begin(
             self.particles, self._material_groups(), dt, v_star, self._held, self._v_light
         )
+        if guess == "previous" and not self.relaxed:
+            self._start_lower(v_star)
         cap = self.settings.max_fixed_point_iterations
         self._one_newton = self.relaxed and self.settings.nesting == "newton"
         if self.relaxed:
@@ -459,22 +481,36 @@ class ImplicitIntegrator(ParticleGridStages):
     # ------------------------------------------------------------------------------ step
     def step(self, dt: float) -> None:
         """Advance by ``dt``, retrying failed steps with Δt halved. Collective."""
-        self._advance(dt, 0)
+        self._advance(dt, 0, self.settings.initial_guess)
         self.step_index += 1
         self.stats["steps"] += 1
 
-    def _advance(self, dt: float, depth: int) -> None:
+    def _advance(self, dt: float, depth: int, guess: str) -> None:
+        """One step of ``dt`` from ``guess``. A failure retries it once from v* (``"inertial"``)
+        when it started from the previous acceleration (an impact reverses it), then as two
+        steps of Δt/2 from v*, nested up to ``max_cutbacks``."""
         with log.stage(log.P2G):
             self._transfer(stress_scale=0.0)
         try:
             with log.stage(log.SOLVE):
-                self._solve(dt)
+                self._solve(dt, guess)
         except PETSc.Error as exc:  # a PETSc failure, not a convergence one: no retry
             raise SimulationError(
                 f"step {self.step_index + 1}: PETSc failed inside the implicit solve at "
                 f"dt = {dt:g} s ({exc}); rerun with -snes_view or -ksp_view for its settings"
             ) from exc
         except StepFailure as failure:
+            if guess == "previous":
+                if self.grid.comm.rank == 0:
+                    print(
+                        f"pnetsim: step {self.step_index + 1}: {failure}; "
+                        f"retrying from v* (initial_guess = inertial)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                self.stats["inertial_retries"] += 1
+                self._advance(dt, depth, "inertial")
+                return
             if depth >= self.settings.max_cutbacks:
                 raise SimulationError(
                     f"step {self.step_index + 1}: {failure} at dt = {dt:g} s after "
@@ -488,8 +524,8 @@ class ImplicitIntegrator(ParticleGridStages):
                     flush=True,
                 )
             self.stats["cutbacks"] += 1
-            self._advance(dt / 2, depth + 1)
-            self._advance(dt / 2, depth + 1)
+            self._advance(dt / 2, depth + 1, "inertial")
+            self._advance(dt / 2, depth + 1, "inertial")
             return
         with log.stage(log.G2P):
             self._g2p(dt)
@@ -517,6 +553,8 @@ class ImplicitIntegrator(ParticleGridStages):
         )
         if new["cutbacks"]:
             text += f", cutbacks {new['cutbacks']}"
+        if new["inertial_retries"]:
+            text += f", retries from v* {new['inertial_retries']}"
         if new["robust_solves"]:
             text += f", robust linear retries {new['robust_solves']}"
         if outside > 0:

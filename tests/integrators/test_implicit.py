@@ -104,6 +104,30 @@ def test_a_resting_body_starts_each_step_at_its_solution_from_its_previous_accel
     assert_all_ranks(np.array_equal(q["accel"], np.zeros_like(q["accel"])), "inertial: unused")
 
 
+def test_a_wrong_previous_acceleration_costs_no_cutback(capsys):
+    """A wrong ā (an impact reverses it): without an F₀ loop Newton starts from v*, the lower
+    E; with one, the step that fails from ā is retried from v*, not cut back. Free fall,
+    where v* is the solution, with one F₀ iteration allowed."""
+    g = np.asarray(_flying_box(2, [0.3, 0.0])["integrator"].get("gravity", [0.0, -9.81]))
+    for material, retries in ((SOFT, 0), (SAND, 1)):
+        data = _flying_box(2, [0.3, 0.0])
+        data["materials"]["m"] = material
+        data["integrator"]["max_fixed_point_iterations"] = 1
+        scene, imp = build(data, comm=MPI.COMM_SELF)
+        imp.particles.accel[:] = 50.0
+        imp.step(scene.integrator.dt)
+        assert imp.stats["inertial_retries"] == retries and imp.stats["cutbacks"] == 0
+        assert retries or imp.stats["newton"] <= 1  # from ā it would take several
+        err = capsys.readouterr().err
+        assert ("step 1: the F0 fixed-point loop reached its cap" in err) == bool(retries)
+        assert ("retrying from v* (initial_guess = inertial)" in err) == bool(retries)
+        p = imp.particles
+        assert np.allclose(p.v, np.array([0.3, 0.0]) + scene.integrator.dt * g, atol=1e-9)
+        assert np.allclose(p.accel, 0.0, atol=1e-9)  # recorded by the step that converged
+        assert ("retries from v* 1" in imp.progress_info()) == bool(retries)
+        imp.destroy()
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
 def test_nodes_of_negligible_mass_are_no_unknowns_and_keep_their_predicted_velocity(dim):
@@ -374,7 +398,7 @@ def test_converged_fixed_point_balances_momentum_with_return_mapped_stresses():
     for _ in range(5):
         imp.step(scene.integrator.dt)
     imp._transfer(stress_scale=0.0)
-    imp._solve(scene.integrator.dt)
+    imp._solve(scene.integrator.dt, "previous")
     pot = imp.potential
     pot.expand(pot.deform(imp._X))
     pot.gradient(None, imp._X, imp._G)
@@ -467,7 +491,7 @@ def test_the_volume_criterion_weighs_each_node_change_by_the_share_of_its_cell_f
         assert_all_ranks(np.isclose(change, expect, rtol=1e-9), f"{change} vs {expect}")
     assert lo[0] / full < 0.1 <= 1.0 <= hi[0] / full  # both ends of the range are tested
     imp.settings = replace(imp.settings, criterion="velocity")
-    imp._predict(scene.integrator.dt)
+    imp._predict(scene.integrator.dt, "inertial")
     dv = x.copy()
     if comm.rank == lo[1]:
         dv[np.flatnonzero(m == lo[0])[0]] = 1.0

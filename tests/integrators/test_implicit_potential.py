@@ -39,7 +39,7 @@ def _integrator(dim: int, material: dict, dt: float = 1e-3):
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
     integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
     integ._transfer(stress_scale=0.0)
-    v_star = integ._predict(dt)
+    v_star = integ._predict(dt, "inertial")
     integ.potential.begin(particles, integ._material_groups(), dt, v_star, integ._held)
     if integ.relaxed:
         integ.potential.expand(particles.F + 0.02)
