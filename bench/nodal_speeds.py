@@ -1,7 +1,9 @@
 """Where an implicit step's fastest nodes are: per step, the largest solved nodal speed |v_i|
 against the step's scale U = max(max_i |v*_i|, |g| Δt), the fill fraction φ_i and mass of
 that node, the largest φ-weighted speed max_i φ_i |v_i| (what the convergence test weighs),
-and the particles' largest speed after G2P.
+and the particles' largest speed after G2P; last, how far the light nodes (below
+``--light`` times the heaviest node's mass, default 1e-4) bend their particles' F: the largest
+change of F_q(v) when those nodes are held at rest instead.
 
     .venv/bin/python bench/nodal_speeds.py --scene runs/metal2d_stiff.toml --dt 1e-2 \\
         --steps 4 --energy condensed
@@ -29,6 +31,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--energy", choices=("scene", "elastic", "condensed"), default="scene")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--light", type=float, default=1e-4, help="light: m_i below this × max m")
     args = ap.parse_args()
 
     import tomllib
@@ -64,21 +67,35 @@ def main() -> None:
     d = grid.dim
     guess = scene.integrator.initial_guess
     print(f"{args.scene}: dt = {dt:g} s, energy {args.energy}, initial_guess {guess}")
-    print(" step        U   max|v|   /U      phi     m/m_max  max phi|v|   /U  particles max|v|")
+    print(
+        " step        U   max|v|   /U      phi     m/m_max  max phi|v|   /U  particles max|v|"
+        "  light max|dF|"
+    )
     solved = {}
-    record = imp._record_acceleration
+    solve = imp._solve
 
-    def watch(v, v_star, step_dt):  # the solved velocities, before G2P moves anything
-        solved["v"] = v.copy()
-        record(v, v_star, step_dt)
+    def watch(step_dt, guess):  # the solved velocities, before G2P moves anything
+        solve(step_dt, guess)
+        v = imp._X.getArray(readonly=True).copy()
+        solved.update(v=v, dF=light_bend(v))
 
-    imp._record_acceleration = watch
+    def light_bend(v):
+        """max_q ‖F_q(v) − F_q(v with the light nodes at rest)‖_max."""
+        pot = imp.potential
+        m = np.repeat(imp.system.node_mass, d)
+        F = pot.deform(imp._X).copy()
+        X = imp._X.duplicate()
+        X.getArray()[:] = np.where(m < args.light * m.max(), 0.0, v)
+        pot._cached = None
+        bent = np.abs(F - pot.deform(X)).max(initial=0.0)
+        pot._cached = None
+        X.destroy()
+        return bent
+
+    imp._solve = watch
     for k in range(args.steps):
         imp.step(dt)
-        v = solved.pop("v", None)
-        if v is None:  # initial_guess = "inertial" records nothing: take the grid velocities
-            v = np.empty(imp.system.n_local * d)
-            imp.system.from_grid(imp._mom, v)
+        v = solved.pop("v")
         U = imp._vtol / scene.integrator.tolerance
         phi = imp._weight if imp._weight is not None else np.ones_like(v)
         m = np.repeat(imp.system.node_mass, d)
@@ -86,7 +103,7 @@ def main() -> None:
         print(
             f"{k + 1:5d} {U:8.3g} {abs(v[i]):8.3g} {abs(v[i]) / U:6.0f} {phi[i]:8.2g} "
             f"{m[i] / m.max():10.2g} {phi[j] * abs(v[j]):10.3g} {phi[j] * abs(v[j]) / U:5.1f} "
-            f"{np.abs(imp.particles.v).max():14.3g}"
+            f"{np.abs(imp.particles.v).max():14.3g} {solved.pop('dF'):14.3g}"
         )
     imp.destroy()
 
