@@ -19,6 +19,8 @@ from pnetsim.errors import SceneError
 
 FACES = ("x_min", "x_max", "y_min", "y_max", "z_min", "z_max")
 WallKind = Literal["sticky", "slip", "separate"]
+#: Where an implicit step's Newton iteration starts (``[integrator] initial_guess``).
+InitialGuess = Literal["previous", "inertial"]
 WALL_KINDS: tuple[str, ...] = ("sticky", "slip", "separate")
 
 
@@ -193,7 +195,7 @@ class IntegratorConfig:
     that change weighted by the share of the node's cell that material fills,
     max_i φ_i |Δv_i| with φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) (``volume``, the default: nodes
     at free surfaces and stencil edges count in proportion; runs/validation/README.md)."""
-    initial_guess: Literal["previous", "inertial"] = "previous"
+    initial_guess: InitialGuess = "previous"
     """Implicit: where Newton starts. ``inertial``: v*_i = v_i^n + Δt g. ``previous`` (the
     default): v*_i + Δt ā_i, with ā_i the mass-weighted P2G of the acceleration each particle
     took from internal and wall forces in its last implicit step (``ParticleSet.accel``), so a

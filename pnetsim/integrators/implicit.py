@@ -50,7 +50,7 @@ from pnetsim import log
 from pnetsim.assembly.system import ActiveSystem
 from pnetsim.assembly.transfers import interpolate, p2g_values
 from pnetsim.boundary import Walls
-from pnetsim.config import EnergyConfig, IntegratorConfig, Scene
+from pnetsim.config import EnergyConfig, InitialGuess, IntegratorConfig, Scene
 from pnetsim.constitutive.model import ConstitutiveModel
 from pnetsim.errors import PnetsimError, SceneError, SimulationError
 from pnetsim.grid import Grid
@@ -302,7 +302,7 @@ class ImplicitIntegrator(ParticleGridStages):
         return ksp
 
     # ------------------------------------------------------------------------------ stages
-    def _predict(self, dt: float, guess: str) -> np.ndarray:
+    def _predict(self, dt: float, guess: InitialGuess) -> np.ndarray:
         """Number the active DOFs; v* = v^n + Δt g there; the initial guess (v*, or v* + Δt ā
         for ``guess = "previous"``) and constraints; the light nodes' velocity, which the solve
         keeps at their v*."""
@@ -424,7 +424,7 @@ class ImplicitIntegrator(ParticleGridStages):
         if e_extrapolated < self.potential.objective(self.snes, self._X):
             x[:] = extrapolated
 
-    def _solve(self, dt: float, guess: str) -> None:
+    def _solve(self, dt: float, guess: InitialGuess) -> None:
         """Minimize E inside the F₀ loop; leave the solved velocities in ``self._mom``.
 
         Each F₀ iteration is one full SNES solve (``nesting = "solve"``) or one Newton step
@@ -485,7 +485,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self.step_index += 1
         self.stats["steps"] += 1
 
-    def _advance(self, dt: float, depth: int, guess: str) -> None:
+    def _advance(self, dt: float, depth: int, guess: InitialGuess) -> None:
         """One step of ``dt`` from ``guess``. A failure retries it once from v* (``"inertial"``)
         when it started from the previous acceleration (an impact reverses it), then as two
         steps of Δt/2 from v*, nested up to ``max_cutbacks``."""
@@ -501,13 +501,7 @@ class ImplicitIntegrator(ParticleGridStages):
             ) from exc
         except StepFailure as failure:
             if guess == "previous":
-                if self.grid.comm.rank == 0:
-                    print(
-                        f"pnetsim: step {self.step_index + 1}: {failure}; "
-                        f"retrying from v* (initial_guess = inertial)",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+                self._log_retry(failure, "from v* (initial_guess = inertial)")
                 self.stats["inertial_retries"] += 1
                 self._advance(dt, depth, "inertial")
                 return
@@ -516,13 +510,7 @@ class ImplicitIntegrator(ParticleGridStages):
                     f"step {self.step_index + 1}: {failure} at dt = {dt:g} s after "
                     f"{depth} cutback(s) (integrator.max_cutbacks = {self.settings.max_cutbacks})"
                 ) from None
-            if self.grid.comm.rank == 0:
-                print(
-                    f"pnetsim: step {self.step_index + 1}: {failure}; "
-                    f"retrying with dt = {dt / 2:g} s",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            self._log_retry(failure, f"with dt = {dt / 2:g} s")
             self.stats["cutbacks"] += 1
             self._advance(dt / 2, depth + 1, "inertial")
             self._advance(dt / 2, depth + 1, "inertial")
@@ -533,6 +521,15 @@ class ImplicitIntegrator(ParticleGridStages):
         with log.stage(log.MIGRATION):
             self._check_domain(dt)
             self._migrate()
+
+    def _log_retry(self, failure: StepFailure, how: str) -> None:
+        """Say on rank 0's stderr why the current step is retried, and how."""
+        if self.grid.comm.rank == 0:
+            print(
+                f"pnetsim: step {self.step_index + 1}: {failure}; retrying {how}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     # ------------------------------------------------------------------------------ protocol
     def progress_info(self) -> str:

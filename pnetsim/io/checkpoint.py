@@ -213,7 +213,8 @@ def read_checkpoint(
     arrays["state"] = state
     for key in OPTIONAL_FIELDS:
         if key not in arrays:
-            arrays[key] = np.zeros_like(arrays["x"])
+            shape, dtype = _specs(dim)[key]
+            arrays[key] = np.zeros((len(arrays["id"]), *shape), dtype)
     if arrays["x"].shape[1:] != (dim,):
         raise SimulationError(f"{path}: positions have shape {arrays['x'].shape}, dim is {dim}")
     return meta, ParticleSet(**arrays)
