@@ -8,12 +8,13 @@
 #   3. the regularizer mu_s = mu, mu/4, mu/16 on sand2d and snow2d;
 #   4. keeping the Hessian and GAMG for a whole step where the F0 loop runs;
 #   5. the linear solve's work per Newton step: smoother iterations and CG tolerance.
+#   6. the Newton matrix matrix-free (Jacobi-CG) or assembled (GAMG, Jacobi) per implicit CFL.
 # Usage: bash bench/implicit_designs.sh   (STEPS=N to time N steps per case, default 6;
 #        SECTIONS="4 5" to run only those sections)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-6}
-SECTIONS=${SECTIONS:-1 2 3 4 5}
+SECTIONS=${SECTIONS:-1 2 3 4 5 6}
 want() { [[ " $SECTIONS " == *" $1 "* ]]; }
 run() {
   local title=$1
@@ -60,5 +61,19 @@ if want 5; then
     run "options: ${opts:-(defaults)}" --cases sand2d,snow2d --energy elastic $opts
     # shellcheck disable=SC2086
     run "options: ${opts:-(defaults)}" --cases metal2d --energy condensed $opts
+  done
+fi
+# 6. The Newton matrix applied matrix-free with Jacobi-CG, against assembled with GAMG and
+#    assembled with Jacobi, on every 2D deck case (the implicit CFL number, column cfl, picks
+#    the default); 3D with STEPS3D steps.
+if want 6; then
+  for opts in "-pnetsim_matrix_free false" "-pnetsim_matrix_free false -pc_type jacobi" \
+    "-pnetsim_matrix_free true"; do
+    # shellcheck disable=SC2086
+    run "options: $opts" --cases sand2d,snow2d,snow2d_impact --energy elastic $opts
+    # shellcheck disable=SC2086
+    run "options: $opts" --cases metal2d --energy condensed $opts
+    # shellcheck disable=SC2086
+    STEPS=${STEPS3D:-3} run "options: $opts" --cases sand3d,snow3d,metal3d --energy elastic $opts
   done
 fi

@@ -14,7 +14,9 @@ objective evaluations (line search) per Newton iteration, the median F₀ contra
 the cutbacks (steps that failed and were retried), the growth of peak memory per particle
 once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wall-time
 split by stage; ``mat``: how often the active set changed and the matrix and its pattern
-were rebuilt in the timed steps. Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
+were rebuilt in the timed steps; ``cfl``: the implicit CFL number c Δt / Δx, which picks the
+Newton matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG;
+``-pnetsim_matrix_free``). Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
 resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
 ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
 of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
@@ -204,6 +206,8 @@ def _worker(
                     "dofs": implicit.system.n_nodes * grid.dim,
                     "dt_implicit": dt_implicit,
                     "dt_explicit": dt_explicit,
+                    "implicit_cfl": implicit.implicit_cfl(),
+                    "matrix_free": implicit.matrix_free,
                     "t_implicit": t_implicit,
                     "t_explicit": t_explicit,
                     "K": t_implicit / t_explicit,
@@ -284,7 +288,8 @@ def run_implicit_benchmark(
     )
     head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
             f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'nt/fp':>6}"
-            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}")  # fmt: skip
+            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>6}"
+            f"{'op':>4}")  # fmt: skip
     print(head)
     for r in records:
         contraction = f"{r['contraction']:.2f}" if r["contraction"] is not None else "-"
@@ -296,6 +301,7 @@ def run_implicit_benchmark(
             f"{r['newton_per_solve']:>6.1f}{r['ksp_per_newton']:>7.1f}"
             f"{r['objective_per_newton']:>7.1f}{contraction:>6}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"
+            f"{r['implicit_cfl']:>6.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")

@@ -8,6 +8,8 @@ on one rank fails every rank instead of leaving the other blocked in a collectiv
 from __future__ import annotations
 
 import gc
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 from mpi4py import MPI
@@ -32,6 +34,26 @@ def _collective_teardown():
     yield
     gc.collect()
     MPI.COMM_WORLD.Barrier()
+
+
+@contextmanager
+def petsc_options(**values: str) -> Iterator[None]:
+    """Set PETSc options (``ksp_max_it="1"``: no leading dash) for the ``with`` block only."""
+    from petsc4py import PETSc
+
+    opts = PETSc.Options()
+    for key, value in values.items():
+        opts.setValue(key, value)
+    try:
+        yield
+    finally:
+        for key in values:
+            opts.delValue(key)
+
+
+#: The assembled Newton matrix with GAMG, for tests of GAMG's settings on soft test scenes
+#: (whose implicit CFL number makes the matrix-free operator the default).
+ASSEMBLED = {"pnetsim_matrix_free": "false"}
 
 
 def gather_by_id(particles, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:

@@ -24,7 +24,7 @@ from pnetsim.assembly.bspline import axis_weights
 
 
 @nb.njit(cache=True, inline="always")
-def _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy):
+def base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy):
     """Fill particle ``q``'s per-axis weights; return the flat index of its base node."""
     bx, _ = axis_weights(x[q, 0], inv_dx, wx, dwx)
     by, _ = axis_weights(x[q, 1], inv_dx, wy, dwy)
@@ -32,7 +32,7 @@ def _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy):
 
 
 @nb.njit(cache=True, inline="always")
-def _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz):
+def base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz):
     """Fill particle ``q``'s per-axis weights; return the flat index of its base node."""
     bx, _ = axis_weights(x[q, 0], inv_dx, wx, dwx)
     by, _ = axis_weights(x[q, 1], inv_dx, wy, dwy)
@@ -45,7 +45,7 @@ def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
-        flat0 = _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
+        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
         g00 = g01 = g10 = g11 = 0.0
         for j in range(3):
             row = flat0 + j * sy
@@ -71,7 +71,7 @@ def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
     wz, dwz = np.empty(3), np.empty(3)
     G = np.empty((3, 3))
     for q in range(x.shape[0]):
-        flat0 = _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
+        flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         G[:] = 0.0
         for k in range(3):
             for j in range(3):
@@ -103,7 +103,7 @@ def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
-        flat0 = _base_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
+        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
         s = dt * vol0[q]
         a00 = s * (P[q, 0, 0] * Fn[q, 0, 0] + P[q, 0, 1] * Fn[q, 0, 1])
         a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1])
@@ -126,7 +126,7 @@ def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
     wz, dwz = np.empty(3), np.empty(3)
     A = np.empty((3, 3))
     for q in range(x.shape[0]):
-        flat0 = _base_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
+        flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         s = dt * vol0[q]
         for a in range(3):
             for b in range(3):

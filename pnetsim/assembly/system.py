@@ -8,8 +8,10 @@ are left out: the unknown vector holds the d components of each node with ``m_i 
 velocity (their predicted one, ``to_grid``). Constrained components (walls) stay
 in the system as identity rows (``assembly.hessian.constrain_values``), so the layout depends
 on the active node set only. The matrix and its COO pattern are rebuilt only when that set
-changes (a moving body changes it every step: the COO indices are compiled and in row order,
-which PETSc's preallocation need not sort; ``bench/assembly_bench.py`` times a rebuild).
+changes, and for a matrix-free solve (``assembled = False``, ``assembly.operator``) only when
+``matrix`` asks for them (a moving body changes the set every step: the COO indices are
+compiled and in row order, which PETSc's preallocation need not sort;
+``bench/assembly_bench.py`` times a rebuild).
 The Hessian is accumulated straight into the COO value array ``values``.
 
 ``to_grid`` and ``from_grid`` move vectors between this layout and the DMDA's. Collective:
@@ -45,8 +47,10 @@ NEGLIGIBLE_MASS = 1e-10
 class ActiveSystem:
     """Numbering of the active DOFs, the matrix on them and its COO value array."""
 
-    def __init__(self, grid: Grid) -> None:
-        self.grid = grid
+    def __init__(self, grid: Grid, assembled: bool = True) -> None:
+        """``assembled = False``: build the matrix only on demand (``matrix``), for solves
+        that apply the Hessian as an operator (``assembly.operator``)."""
+        self.grid, self.assembled = grid, assembled
         self.dim = d = grid.dim
         self.comm: MPI.Comm = grid.comm
         self._index = grid.create_global(scalar=True)
@@ -68,13 +72,15 @@ class ActiveSystem:
         self._owned_in_ghost = (self._owned_xyz - self.origin) @ self.strides
         self.mat: PETSc.Mat | None = None
         self._key: tuple[np.ndarray, np.ndarray] | None = None
+        self._stale = True  # the matrix does not match the numbering
         self.rebuilds = 0
         self.center = center_offset(d)
 
     # --------------------------------------------------------------------------- numbering
     def update(self, mass: PETSc.Vec) -> bool:
         """Number the nodes with (non-negligible) mass in ``mass`` (DMDA scalar global vector);
-        rebuild the matrix if the set changed. Return whether it did. Collective."""
+        rebuild the matrix if the set changed (when ``assembled``). Return whether the set
+        changed. Collective."""
         d = self.dim
         m_owned = mass.getArray(readonly=True)
         m_max = self.comm.allreduce(float(m_owned.max(initial=0.0)), op=MPI.MAX)
@@ -106,13 +112,24 @@ class ActiveSystem:
         )
         if self.comm.allreduce(changed, op=MPI.LOR):
             self._key = (self.node_slot, self.slot_global)
-            self._build_matrix(n_local * d, self.n_nodes * d)
-            self.rebuilds += 1
+            self._stale = True
+            if self.assembled:
+                self.matrix()
             return True
         return False
 
-    def _build_matrix(self, n_local: int, n_global: int) -> None:
+    def matrix(self) -> PETSc.Mat:
+        """The AIJ matrix on the current numbering, its COO pattern built if it is stale.
+        Collective."""
+        if self._stale:
+            self._build_matrix()
+            self._stale = False
+            self.rebuilds += 1
+        return self.mat
+
+    def _build_matrix(self) -> None:
         d = self.dim
+        n_local, n_global = self.n_local * d, self.n_nodes * d
         pi, po, pj = pair_pattern(self.node_slot, self._shape_xyz)
         self.run_start, self.pair_local = pair_runs(pi, po, self.slot_global.shape[0], n_offsets(d))
         self.po, self.pj = po.astype(np.uint8), pj.astype(np.int32)  # offsets < 5³ < 256

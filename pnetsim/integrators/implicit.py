@@ -47,6 +47,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from pnetsim import log
+from pnetsim.assembly.operator import HessianOperator
 from pnetsim.assembly.system import ActiveSystem
 from pnetsim.assembly.transfers import interpolate, p2g_values
 from pnetsim.boundary import Walls
@@ -74,6 +75,17 @@ MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 #: (measured: sand2d K 212 → 142, metal2d with NN = ψ 397 → 305, snow2d unchanged), off
 #: otherwise, where it would turn Newton into a chord method.
 LAG_OPTION = "pnetsim_jacobian_per_step"
+#: Apply the Newton matrix as an operator (``assembly.operator``) with a Jacobi-preconditioned
+#: CG instead of assembling it for GAMG (PETSc option, true or false).
+MATRIX_FREE_OPTION = "pnetsim_matrix_free"
+#: Its default: matrix-free where the implicit CFL number c Δt / Δx of the scene's stiffest
+#: material is at most this (the mass then dominates the Newton matrix, and Jacobi-CG needs a
+#: few iterations without a GAMG set-up or a matrix per Newton step), assembled + GAMG above.
+#: Measured (bench/README.md, "Matrix-free Newton systems"): sand2d (3.8) and snow2d (5.1)
+#: faster matrix-free, metal2d (30) 1.3× slower.
+MATRIX_FREE_CFL = 10.0
+#: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
+MATRIX_FREE_PCS = ("jacobi", "none")
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -176,8 +188,13 @@ class ImplicitIntegrator(ParticleGridStages):
         self._vol, self._vol_local = grid.create_global(scalar=True), grid.create_local(scalar=True)
         self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
-        self.system = ActiveSystem(grid)
+        self.matrix_free = PETSc.Options().getBool(
+            MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL
+        )
+        self.system = ActiveSystem(grid, assembled=not self.matrix_free)
         self.potential = IncrementalPotential(grid, self.system, self.energies)
+        self._operator = HessianOperator(grid, self.system) if self.matrix_free else None
+        self.potential.operator = self._operator
         owned_shape = grid.owned.shape_czyx
         self._wall_fixed, self._wall_sign = wall_constraints(walls, owned_shape, grid.dim)
         self._X: PETSc.Vec | None = None
@@ -196,6 +213,11 @@ class ImplicitIntegrator(ParticleGridStages):
         self._reported = dict(self.stats)
         self.contraction: list[float] = []
 
+    def implicit_cfl(self) -> float:
+        """c Δt / Δx at the scene's Δt for the stiffest material (c: its P-wave speed)."""
+        c = max(m.wave_speed() for m in self.models)
+        return c * self.settings.dt / self.grid.dx
+
     # ------------------------------------------------------------------------------ solver
     def _create_snes(self) -> PETSc.SNES:
         snes = PETSc.SNES().create(comm=self.grid.comm)
@@ -206,11 +228,22 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp = snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=KSP_RTOL, max_it=500)
-        ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        _default_options("", GAMG_DEFAULTS)
         opts = PETSc.Options()
+        if self.matrix_free:
+            ksp.getPC().setType(PETSc.PC.Type.JACOBI)
+        else:
+            ksp.getPC().setType(PETSc.PC.Type.GAMG)
+            _default_options("", GAMG_DEFAULTS)
         self.potential.lag_per_step = opts.getBool(LAG_OPTION, self.relaxed)
         snes.setFromOptions()
+        if self.matrix_free and ksp.getPC().getType() not in MATRIX_FREE_PCS:
+            raise SceneError(
+                "-pc_type",
+                f"{ksp.getPC().getType()} needs the assembled matrix, which -{MATRIX_FREE_OPTION} "
+                f"(default here: implicit CFL number {self.implicit_cfl():.3g} <= "
+                f"{MATRIX_FREE_CFL:g}) leaves out: use -pc_type "
+                f"{' or '.join(MATRIX_FREE_PCS)}, or add -{MATRIX_FREE_OPTION} false",
+            )
         snes.setConvergenceTest(self._converged)
         hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")
         if hessian not in ("elastic", "network"):
@@ -231,7 +264,8 @@ class ImplicitIntegrator(ParticleGridStages):
         self._X = self.system.create_vec()
         self._G = self.system.create_vec()
         self.snes.setFunction(self.potential.gradient, self._G)
-        self.snes.setJacobian(self.potential.hessian, self.system.mat, self.system.mat)
+        mat = self._operator.resize() if self.matrix_free else self.system.matrix()
+        self.snes.setJacobian(self.potential.hessian, mat, mat)
 
     def _converged(self, snes: PETSc.SNES, its: int, norms: tuple[float, float, float]) -> int:
         """Velocity criterion: the last step changed no nodal velocity by more than vtol;
@@ -262,7 +296,8 @@ class ImplicitIntegrator(ParticleGridStages):
         """One SNES solve from the current ``self._X``; a failure raises ``StepFailure``.
 
         A failed linear solve (e.g. GAMG's Chebyshev smoother found indefinite on a stiff,
-        freshly contacting system) is retried once with the robust linear solver."""
+        freshly contacting system) is retried once with the robust linear solver; a
+        matrix-free solve assembles the matrix for it (CG keeps the operator)."""
         reason = self._snes_solve()
         if reason == _R.DIVERGED_LINEAR_SOLVE:
             # Its smoother defaults enter the database only now: GAMG reads them at PCSetUp,
@@ -270,10 +305,15 @@ class ImplicitIntegrator(ParticleGridStages):
             _default_options(ROBUST_PREFIX, GAMG_SMOOTHER)
             main = self.snes.getKSP()
             self.snes.setKSP(self._robust_ksp)
+            if self.matrix_free:
+                op = self._operator.mat
+                self.snes.setJacobian(self.potential.hessian, op, self.system.matrix())
             try:
                 reason = self._snes_solve()
             finally:
                 self.snes.setKSP(main)
+                if self.matrix_free:
+                    self.snes.setJacobian(self.potential.hessian, op, op)
             self.stats["robust_solves"] += 1
         if reason < 0:
             why = f"SNES {REASONS.get(reason, reason)}"
@@ -569,6 +609,8 @@ class ImplicitIntegrator(ParticleGridStages):
         self.snes.destroy()
         self._robust_ksp.destroy()
         self.potential.destroy()
+        if self._operator is not None:
+            self._operator.close()
         self.system.destroy()
         super().destroy()
 

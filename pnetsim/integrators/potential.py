@@ -20,6 +20,7 @@ from petsc4py import PETSc
 
 from pnetsim import log
 from pnetsim.assembly.deformation import gather_deformation, scatter_stress
+from pnetsim.assembly.operator import HessianOperator
 from pnetsim.assembly.system import ActiveSystem
 from pnetsim.grid import Grid
 from pnetsim.particles import ParticleSet
@@ -40,7 +41,9 @@ class IncrementalPotential:
         #: Assemble the Hessian once per step (and after an active-set change) and keep it:
         #: an unchanged matrix also keeps its preconditioner (PETSc skips PCSetUp).
         self.lag_per_step = False
-        self._assembled = False
+        self._assembled_into: int | None = None  # the handle of the matrix H is in
+        #: ``assembly.operator.HessianOperator`` of a matrix-free solve, if any.
+        self.operator: HessianOperator | None = None
 
     # ------------------------------------------------------------------------ set-up
     def begin(
@@ -68,7 +71,7 @@ class IncrementalPotential:
         self.fixed = fixed
         self._fixed_slots = self.system.slot_fixed(fixed.reshape(-1, self.grid.dim))
         self._cached = self._reaction_for = None
-        self._assembled = False
+        self._assembled_into = None
 
     # ------------------------------------------------------------------------ particles
     def deform(self, X: PETSc.Vec) -> np.ndarray:
@@ -152,9 +155,11 @@ class IncrementalPotential:
         return self.reaction
 
     def hessian(self, snes: PETSc.SNES, X: PETSc.Vec, J: PETSc.Mat, P: PETSc.Mat) -> None:
-        if self.lag_per_step and self._assembled:
+        """A_q = ∂²Ψ/∂F²₊ per particle, handed to the operator (``operator``, a Python ``J``
+        or ``P``) and accumulated into an AIJ ``P`` (the system's matrix)."""
+        if self.lag_per_step and self._assembled_into == P.handle:
             return
-        self._assembled = True
+        self._assembled_into = P.handle
         with log.stage(log.ASSEMBLY):
             grid, sys = self.grid, self.system
             F = self.deform(X)
@@ -162,9 +167,12 @@ class IncrementalPotential:
             H = np.empty((F.shape[0], d2, d2))
             for i, sl in self.groups:
                 H[sl] = self.energies[i].hessian(F[sl])
-            sys.assemble(H, self.p.F, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
-            if J != P:
-                J.assemble()
+            if self.operator is not None:
+                self.operator.set_particles(H, self.p.F, self.p.vol0, self.dt, self.p.x, self.fixed)
+            if P.getType() != PETSc.Mat.Type.PYTHON:
+                sys.assemble(H, self.p.F, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
+            if J != P and J.getType() != PETSc.Mat.Type.PYTHON:
+                J.assemble()  # -snes_mf_operator
             self.evaluations["hessian"] += 1
 
     def destroy(self) -> None:

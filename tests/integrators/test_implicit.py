@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import assert_all_ranks, gather_by_id, scene_dict
+from conftest import ASSEMBLED, assert_all_ranks, gather_by_id, petsc_options, scene_dict
 from mpi4py import MPI
 
 from pnetsim.boundary import Walls
@@ -213,13 +213,9 @@ def test_large_dt_is_stable_where_explicit_is_refused():
 
 def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
     """The SOR smoother defaults must survive to PCSetUp (GAMG reads them there)."""
-    from petsc4py import PETSc
 
     def smoother(user: str | None) -> tuple[str, str]:
-        opts = PETSc.Options()
-        if user:
-            opts.setValue("mg_levels_ksp_type", user)
-        try:
+        with petsc_options(**ASSEMBLED, **({"mg_levels_ksp_type": user} if user else {})):
             scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
             imp.step(scene.integrator.dt)
             pc = imp.snes.getKSP().getPC()
@@ -228,8 +224,6 @@ def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
             kinds = level.getType(), level.getPC().getType()
             imp.destroy()
             return kinds
-        finally:
-            opts.delValue("mg_levels_ksp_type")
 
     assert smoother(None) == ("richardson", "sor")
     assert smoother("chebyshev")[0] == "chebyshev"
@@ -245,9 +239,11 @@ def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
     sand.destroy()
 
 
-def test_the_robust_retry_survives_an_active_set_change():
+@pytest.mark.parametrize("matrix_free", ["true", "false"])
+def test_the_robust_retry_survives_an_active_set_change(matrix_free):
     """The robust KSP keeps its operators between retries: a resized system must not break it
-    (PETSc: "Cannot change local size of Amat after use")."""
+    (PETSc: "Cannot change local size of Amat after use"). Matrix-free, it preconditions the
+    operator with GAMG on the matrix assembled for it."""
     from petsc4py import PETSc
 
     data = _drop(dt=5e-3)
@@ -255,7 +251,8 @@ def test_the_robust_retry_survives_an_active_set_change():
         {"shape": "sphere", "material": "m", "center": [0.5, 0.3], "radius": 0.08,
          "velocity": [0.7, -2.0]}
     ]  # fmt: skip
-    scene, imp = build(data, comm=MPI.COMM_SELF)
+    with petsc_options(pnetsim_matrix_free=matrix_free):
+        scene, imp = build(data, comm=MPI.COMM_SELF)
     solve = imp._snes_solve
     state = {"fail": True}
 
@@ -274,18 +271,18 @@ def test_the_robust_retry_survives_an_active_set_change():
     assert imp.stats["robust_solves"] == 6 and len(sizes) >= 2
     robust = imp._robust_ksp
     assert (robust.getType(), robust.getPC().getType()) == ("cg", "gamg")  # kept by the reset
+    amat, pmat = robust.getOperators()
+    expected = ("python", "seqaij") if imp.matrix_free else ("seqaij", "seqaij")
+    assert (amat.getType(), pmat.getType()) == expected
+    assert imp.snes.getKSP().getPC().getType() == ("jacobi" if imp.matrix_free else "gamg")
     imp.destroy()
 
 
-def test_a_failed_linear_solve_names_how_the_robust_retry_failed():
-    from petsc4py import PETSc
-
-    opts = PETSc.Options()
+@pytest.mark.parametrize("matrix_free", ["true", "false"])
+def test_a_failed_linear_solve_names_how_the_robust_retry_failed(matrix_free):
     tight = {"ksp_max_it": "1", "ksp_rtol": "1e-12", "robust_ksp_max_it": "1",
              "robust_ksp_rtol": "1e-12"}  # fmt: skip
-    for k, v in tight.items():
-        opts.setValue(k, v)
-    try:
+    with petsc_options(pnetsim_matrix_free=matrix_free, **tight):
         scene, imp = build(_drop(dt=5e-3, max_cutbacks=0), comm=MPI.COMM_SELF)
         with pytest.raises(
             SimulationError,
@@ -293,9 +290,33 @@ def test_a_failed_linear_solve_names_how_the_robust_retry_failed():
         ):
             imp.step(scene.integrator.dt)
         imp.destroy()
-    finally:
-        for k in tight:
-            opts.delValue(k)
+
+
+def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_options_win():
+    """Soft scenes apply the operator with Jacobi-CG; stiff ones assemble for GAMG."""
+    from pnetsim.integrators.implicit import MATRIX_FREE_CFL
+
+    scene, soft = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    stiff_data = _drop(dt=1e-2)
+    stiff_data["materials"]["m"] = dict(SOFT, E=1e10)
+    _, stiff = build(stiff_data, comm=MPI.COMM_SELF)
+    assert soft.implicit_cfl() <= MATRIX_FREE_CFL < stiff.implicit_cfl()
+    c = max(m.wave_speed() for m in soft.models)
+    assert soft.implicit_cfl() == pytest.approx(c * 5e-3 / scene.domain.dx)
+    assert soft.matrix_free and soft.snes.getKSP().getPC().getType() == "jacobi"
+    assert not stiff.matrix_free and stiff.snes.getKSP().getPC().getType() == "gamg"
+    with petsc_options(**ASSEMBLED):
+        _, assembled = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    assert not assembled.matrix_free
+    for imp in (soft, stiff, assembled):
+        imp.destroy()
+
+
+def test_a_preconditioner_that_needs_the_matrix_is_refused_matrix_free():
+    with petsc_options(pnetsim_matrix_free="true", pc_type="gamg"):
+        refused = r"-pc_type.*gamg needs the assembled matrix.*-pnetsim_matrix_free false"
+        with pytest.raises(SceneError, match=refused):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
 def test_a_petsc_error_in_the_solve_stops_naming_the_step():
@@ -314,19 +335,25 @@ def test_a_petsc_error_in_the_solve_stops_naming_the_step():
     imp.destroy()
 
 
-def test_newton_converges_quadratically_with_the_exact_hessian():
+@pytest.mark.parametrize("matrix_free", ["true", "false"])
+def test_newton_converges_quadratically_with_the_exact_hessian(matrix_free):
+    """Exact linear solves: LU on the assembled matrix, or CG to round-off on the operator."""
     from petsc4py import PETSc
 
     data = _drop(dt=5e-3, tolerance=1e-14)
-    scene, imp = build(data, comm=MPI.COMM_SELF)
+    with petsc_options(pnetsim_matrix_free=matrix_free):
+        scene, imp = build(data, comm=MPI.COMM_SELF)
     rng = np.random.default_rng(0)
     # Stretched by 5 %: every particle's ∂²ψ/∂F² is SPD there (rotations of an unstressed
     # body are zero modes, and compression makes Neo-Hookean indefinite), so the projection
     # changes nothing and Newton is exact.
     imp.particles.F[:] = 1.05 * np.eye(2) + 0.005 * rng.standard_normal(imp.particles.F.shape)
     ksp = imp.snes.getKSP()
-    ksp.setType(PETSc.KSP.Type.PREONLY)
-    ksp.getPC().setType(PETSc.PC.Type.LU)
+    if imp.matrix_free:
+        ksp.setTolerances(rtol=1e-14, max_it=10_000)
+    else:
+        ksp.setType(PETSc.KSP.Type.PREONLY)
+        ksp.getPC().setType(PETSc.PC.Type.LU)
     imp.snes.setConvergenceHistory()
     imp.step(scene.integrator.dt)
     fnorms = np.asarray(imp.snes.getConvergenceHistory()[0])
@@ -538,6 +565,24 @@ def test_the_volume_criterion_reaches_the_same_step_when_tight():
     assert np.abs(a["x"] - b["x"]).max() < 1e-6 * runs[0][0].domain.dx
     for _, imp in runs:
         imp.destroy()
+
+
+@pytest.mark.mpi
+def test_matrix_free_and_assembled_newton_reach_the_same_steps():
+    """The same Newton steps, whichever way H is applied: positions agree to the tolerance."""
+    data = _column(tolerance=1e-9)
+    data["bodies"][0].update(lower=[0.42, 3 / 32], upper=[0.62, 0.4])  # across the split
+    runs = []
+    for matrix_free in ("true", "false"):
+        with petsc_options(pnetsim_matrix_free=matrix_free, ksp_rtol="1e-10"):
+            scene, imp = build(data)
+        for _ in range(5):
+            imp.step(scene.integrator.dt)
+        runs.append(gather_by_id(imp.particles))
+        assert_all_ranks(imp.stats["cutbacks"] == 0, "no cutback")
+        imp.destroy()
+    err = np.abs(runs[0]["x"] - runs[1]["x"]).max()
+    assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
 
 
 @pytest.mark.mpi

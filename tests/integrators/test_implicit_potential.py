@@ -5,6 +5,7 @@ import pytest
 from conftest import assert_all_ranks, scene_dict
 from petsc4py import PETSc
 
+from pnetsim.assembly.operator import HessianOperator
 from pnetsim.boundary import Walls
 from pnetsim.config import scene_from_dict
 from pnetsim.integrators import ImplicitIntegrator
@@ -100,7 +101,7 @@ def test_hessian_is_the_derivative_of_the_gradient(dim, material):
     pot = integ.potential
     x = _random_vec(integ, 1, 1e-3)
     p = _random_vec(integ, 2, 1.0)
-    mat = integ.system.mat
+    mat = integ.system.matrix()
     pot.hessian(None, x, mat, mat)
     hp = integ.system.create_vec()
     mat.mult(p, hp)
@@ -127,7 +128,7 @@ def test_constrained_components_have_identity_rows_and_zero_gradient():
     g = integ.system.create_vec()
     integ.potential.gradient(None, x, g)
     assert_all_ranks(np.all(g.getArray()[held] == 0.0), "held gradient entries are zero")
-    mat = integ.system.mat
+    mat = integ.system.matrix()
     integ.potential.hessian(None, x, mat, mat)
     e = integ.system.create_vec()
     start = e.getOwnershipRange()[0]
@@ -136,4 +137,40 @@ def test_constrained_components_have_identity_rows_and_zero_gradient():
     mat.mult(e, y)
     ok = np.allclose(y.getArray()[held], 1.0) and start >= 0
     assert_all_ranks(ok, "identity rows on held components")
+    integ.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize(
+    "material",
+    [{"elasticity": "neo_hookean", "E": 1.0e4, "nu": 0.3, "rho": 1000.0}, SAND],
+    ids=["neo_hookean", "relaxed_sand"],
+)
+def test_the_matrix_free_operator_is_the_assembled_matrix(dim, material):
+    """H x and diag(H) of ``HessianOperator`` equal the AIJ matrix's, held components included."""
+    integ = _integrator(dim, material)
+    held = integ._held.copy()
+    held[::5] = True
+    integ.potential.set_fixed(held)
+    pot = integ.potential
+    x = _random_vec(integ, 1, 0.1)
+    operator = HessianOperator(integ.grid, integ.system)
+    shell = operator.resize()
+    pot.operator = operator
+    pot.hessian(None, x, shell, shell)
+    mat = integ.system.matrix()
+    pot.hessian(None, x, mat, mat)
+    p = _random_vec(integ, 2, 1.0)
+    p.getArray()[held] = 1.0  # identity rows and columns: H p = p there
+    y_op, y_mat = integ.system.create_vec(), integ.system.create_vec()
+    shell.mult(p, y_op)
+    mat.mult(p, y_mat)
+    err = (y_op - y_mat).norm() / y_mat.norm()
+    assert_all_ranks(err < 1e-12, f"H p: relative difference {err}")
+    d_op, d_mat = shell.getDiagonal(), mat.getDiagonal()
+    err = (d_op - d_mat).norm() / d_mat.norm()
+    assert_all_ranks(err < 1e-12, f"diag H: relative difference {err}")
+    assert_all_ranks(np.all(d_op.getArray()[held] == 1.0), "unit diagonal on held components")
+    operator.close()
     integ.destroy()
