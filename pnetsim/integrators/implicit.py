@@ -78,12 +78,14 @@ LAG_OPTION = "pnetsim_jacobian_per_step"
 #: Apply the Newton matrix as an operator (``assembly.operator``) with a Jacobi-preconditioned
 #: CG instead of assembling it for GAMG (PETSc option, true or false).
 MATRIX_FREE_OPTION = "pnetsim_matrix_free"
-#: Its default: matrix-free where the implicit CFL number c Δt / Δx of the scene's stiffest
-#: material is at most this (the mass then dominates the Newton matrix, and Jacobi-CG needs a
-#: few iterations without a GAMG set-up or a matrix per Newton step), assembled + GAMG above.
-#: Measured (bench/README.md, "Matrix-free Newton systems"): sand2d (3.8) and snow2d (5.1)
-#: faster matrix-free, metal2d (30) 1.3× slower.
-MATRIX_FREE_CFL = 10.0
+#: Its default, per dimension: matrix-free where the implicit CFL number c Δt / Δx of the
+#: scene's stiffest material is at most this. The mass then dominates the Newton matrix, and
+#: Jacobi-CG needs a few more iterations than GAMG, each the cost of a ∇E evaluation, where
+#: assembling costs O(3^{2d}) per particle and GAMG a set-up per step: ×3 more in 3D.
+#: Measured (bench/README.md, "Matrix-free Newton systems"): 2D sand2d (3.8) faster
+#: matrix-free, snow2d (5.1) and metal2d (30) slower; 3D sand3d (0.94), snow3d (2.5) and
+#: metal3d (9.3) faster.
+MATRIX_FREE_CFL = {2: 4.5, 3: 13.5}
 #: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
 MATRIX_FREE_PCS = ("jacobi", "none")
 #: Options prefix of the linear solver a failed linear solve is retried with.
@@ -189,7 +191,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
         self.matrix_free = PETSc.Options().getBool(
-            MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL
+            MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL[grid.dim]
         )
         self.system = ActiveSystem(grid, assembled=not self.matrix_free)
         self.potential = IncrementalPotential(grid, self.system, self.energies)
@@ -240,8 +242,9 @@ class ImplicitIntegrator(ParticleGridStages):
             raise SceneError(
                 "-pc_type",
                 f"{ksp.getPC().getType()} needs the assembled matrix, which -{MATRIX_FREE_OPTION} "
-                f"(default here: implicit CFL number {self.implicit_cfl():.3g} <= "
-                f"{MATRIX_FREE_CFL:g}) leaves out: use -pc_type "
+                f"(default where the implicit CFL number is at most "
+                f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves out: "
+                f"use -pc_type "
                 f"{' or '.join(MATRIX_FREE_PCS)}, or add -{MATRIX_FREE_OPTION} false",
             )
         snes.setConvergenceTest(self._converged)

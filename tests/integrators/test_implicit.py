@@ -300,7 +300,7 @@ def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_optio
     stiff_data = _drop(dt=1e-2)
     stiff_data["materials"]["m"] = dict(SOFT, E=1e10)
     _, stiff = build(stiff_data, comm=MPI.COMM_SELF)
-    assert soft.implicit_cfl() <= MATRIX_FREE_CFL < stiff.implicit_cfl()
+    assert soft.implicit_cfl() <= MATRIX_FREE_CFL[2] < stiff.implicit_cfl()
     c = max(m.wave_speed() for m in soft.models)
     assert soft.implicit_cfl() == pytest.approx(c * 5e-3 / scene.domain.dx)
     assert soft.matrix_free and soft.snes.getKSP().getPC().getType() == "jacobi"
@@ -308,7 +308,14 @@ def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_optio
     with petsc_options(**ASSEMBLED):
         _, assembled = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
     assert not assembled.matrix_free
-    for imp in (soft, stiff, assembled):
+    between = {}  # c Δt / Δx = 8.2: matrix-free in 3D only, where assembling costs 3× more
+    for dim in (2, 3):
+        data = _flying_box(dim, [0.0] * dim)
+        data["integrator"]["dt"] = 0.07
+        _, between[dim] = build(data, comm=MPI.COMM_SELF)
+        assert MATRIX_FREE_CFL[2] < between[dim].implicit_cfl() <= MATRIX_FREE_CFL[3]
+    assert between[3].matrix_free and not between[2].matrix_free
+    for imp in (soft, stiff, assembled, *between.values()):
         imp.destroy()
 
 
