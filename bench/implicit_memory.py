@@ -16,8 +16,9 @@ at the resolution of a 2 M-particle run, not a denser or sparser one.
 
 ``--stages CASE`` instead runs one case in this process (one rank, NN = ψ) and prints the
 resident set after each stage of its first implicit step — particles, integrator, the
-matrix pattern, the first Hessian with GAMG's set-up — with the pattern's size, so the
-growth per particle can be split by what holds it.
+matrix pattern (where the Newton matrix is assembled), the first Hessian, the solved step —
+with the pattern's size, so the growth per particle can be split by what holds it. PETSc
+options in ``PETSC_OPTIONS`` apply (``-pnetsim_matrix_free false``: the assembled matrix).
 """
 
 from __future__ import annotations
@@ -118,12 +119,16 @@ def stages(case: str) -> int:
         integ.step(dt)
     finally:
         ActiveSystem._build_matrix = build
-    mark("first step (GAMG set up, solved)")
+    mark("first step (solved)")
     system = integ.system
-    entries = system.n_pairs * grid.dim * grid.dim
+    if integ.matrix_free:
+        matrix = "no matrix (matrix-free Newton systems, -pnetsim_matrix_free)"
+    else:
+        entries = system.n_pairs * grid.dim * grid.dim
+        matrix = f"{system.n_pairs} node pairs, {entries} matrix entries"
     print(
-        f"{case}: {n} particles, {system.n_nodes} active nodes, {system.n_pairs} node "
-        f"pairs, {entries} matrix entries; resident set after each stage:"
+        f"{case}: {n} particles, {system.n_nodes} active nodes, {matrix}; "
+        "resident set after each stage:"
     )
     print(f"{'stage':<34}{'current MB':>11}{'peak MB':>9}{'kB/particle':>13}")
     prev = None

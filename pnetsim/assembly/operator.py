@@ -22,12 +22,11 @@ import numpy as np
 from petsc4py import PETSc
 
 from pnetsim.assembly.deformation import base_node_2d, base_node_3d
-from pnetsim.assembly.stencil import particle_stencil
 from pnetsim.grid import Grid
 
 
 @nb.njit(cache=True)
-def _apply_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
+def _apply_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     dF, dP = np.empty(4), np.empty(4)
@@ -37,9 +36,11 @@ def _apply_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
         for j in range(3):
             row = flat0 + j * sy
             for i in range(3):
-                n = row + i
+                n = node_slot[row + i]
+                if n < 0:  # no unknown: the direction is zero there
+                    continue
                 gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                u0, u1 = grid_u[n, 0], grid_u[n, 1]
+                u0, u1 = u[n, 0], u[n, 1]
                 g00 += u0 * gx
                 g01 += u0 * gy
                 g10 += u1 * gx
@@ -59,14 +60,16 @@ def _apply_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
         for j in range(3):
             row = flat0 + j * sy
             for i in range(3):
-                n = row + i
+                n = node_slot[row + i]
+                if n < 0:
+                    continue
                 gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                grid_f[n, 0] += a00 * gx + a01 * gy
-                grid_f[n, 1] += a10 * gx + a11 * gy
+                f[n, 0] += a00 * gx + a01 * gy
+                f[n, 1] += a10 * gx + a11 * gy
 
 
 @nb.njit(cache=True)
-def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
+def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
@@ -80,13 +83,15 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
                 row = flat0 + k * sz + j * sy
                 wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
                 for i in range(3):
-                    n = row + i
+                    n = node_slot[row + i]
+                    if n < 0:
+                        continue
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
                     for a in range(3):
-                        u = grid_u[n, a]
-                        G[a, 0] += u * gx
-                        G[a, 1] += u * gy
-                        G[a, 2] += u * gz
+                        ua = u[n, a]
+                        G[a, 0] += ua * gx
+                        G[a, 1] += ua * gy
+                        G[a, 2] += ua * gz
         for a in range(3):
             for b in range(3):
                 dF[3 * a + b] = dt * (
@@ -110,63 +115,97 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f):
                 row = flat0 + k * sz + j * sy
                 wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
                 for i in range(3):
-                    n = row + i
+                    n = node_slot[row + i]
+                    if n < 0:
+                        continue
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
                     for a in range(3):
-                        grid_f[n, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
+                        f[n, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
 
 
 @nb.njit(cache=True)
-def _diagonal_kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_diag):
-    d = x.shape[1]
-    W, DW = np.empty((3, 3)), np.empty((3, 3))
-    idx, grad, loc = np.empty(27, np.int64), np.empty((27, 3)), np.empty((27, 3), np.int64)
+def _diagonal_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
+    sy = strides[1]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for q in range(x.shape[0]):
+        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
+        s = dt * dt * vol0[q]
+        for j in range(3):
+            row = flat0 + j * sy
+            for i in range(3):
+                n = node_slot[row + i]
+                if n < 0:
+                    continue
+                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
+                b0 = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
+                b1 = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
+                for g in range(2):
+                    r = 2 * g
+                    acc = Hq[q, r, r] * b0 * b0 + Hq[q, r + 1, r + 1] * b1 * b1
+                    acc += (Hq[q, r, r + 1] + Hq[q, r + 1, r]) * b0 * b1
+                    diag[n, g] += s * acc
+
+
+@nb.njit(cache=True)
+def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
+    sy, sz = strides[1], strides[2]
+    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    wz, dwz = np.empty(3), np.empty(3)
     b = np.empty(3)
     for q in range(x.shape[0]):
-        nn = particle_stencil(x, q, inv_dx, origin, strides, W, DW, idx, grad, loc)
+        flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         s = dt * dt * vol0[q]
-        for n in range(nn):
-            for e in range(d):
-                acc = 0.0
-                for a in range(d):
-                    acc += Fn[q, a, e] * grad[n, a]
-                b[e] = acc
-            for g in range(d):
-                acc = 0.0
-                for e in range(d):
-                    for f in range(d):
-                        acc += Hq[q, g * d + e, g * d + f] * b[e] * b[f]
-                grid_diag[idx[n], g] += s * acc
+        for k in range(3):
+            for j in range(3):
+                row = flat0 + k * sz + j * sy
+                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
+                for i in range(3):
+                    n = node_slot[row + i]
+                    if n < 0:
+                        continue
+                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
+                    for e in range(3):
+                        b[e] = Fn[q, 0, e] * gx + Fn[q, 1, e] * gy + Fn[q, 2, e] * gz
+                    for g in range(3):
+                        acc = 0.0
+                        for e in range(3):
+                            for f in range(3):
+                                acc += Hq[q, 3 * g + e, 3 * g + f] * b[e] * b[f]
+                        diag[n, g] += s * acc
 
 
-def apply_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f) -> None:
-    """grid_f[i] += Δt² Σ_q V⁰_q Σ_j B_iqᵀ A_q B_jq u_j (ADD): the particle part of H u."""
+def apply_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f) -> None:
+    """f[i] += Δt² Σ_q V⁰_q Σ_j B_iqᵀ A_q B_jq u_j (ADD): the particle part of H u, on the
+    slots (``ActiveSystem.node_slot`` of each node of the ghosted block; −1: no unknown)."""
     kernel = _apply_2d if x.shape[1] == 2 else _apply_3d
-    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_u, grid_f)
+    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f)
 
 
-def hessian_diagonal(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_diag) -> None:
-    """grid_diag[i, γ] += Δt² Σ_q V⁰_q b_iqᵀ A^q_{γ·,γ·} b_iq (ADD): diag H's particle part."""
-    _diagonal_kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, grid_diag)
+def hessian_diagonal(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag) -> None:
+    """diag[i, γ] += Δt² Σ_q V⁰_q b_iqᵀ A^q_{γ·,γ·} b_iq (ADD): diag H's particle part, on
+    the slots."""
+    kernel = _diagonal_2d if x.shape[1] == 2 else _diagonal_3d
+    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag)
 
 
 class HessianOperator:
     """Context of the Python matrix y = H x on an ``ActiveSystem``'s DOFs (module doc).
 
+    The kernels work on the system's *slots* (its active nodes in the ghosted block): a PETSc
+    scatter brings the direction's ghost slots from their owners and adds the products of
+    ghost slots back, so a product costs O(particles + active nodes), not O(grid nodes).
     ``set_particles`` hands it the particles' A_q for the current Newton step; ``resize``
-    makes a new matrix after the system's numbering changed."""
+    makes a new matrix and scatter after the system's numbering changed."""
 
     def __init__(self, grid: Grid, system) -> None:
         self.grid, self.system = grid, system
-        self._u, self._u_local = grid.create_global(), grid.create_local()
-        self._f, self._f_local = grid.create_global(), grid.create_local()
         self.mat: PETSc.Mat | None = None
+        self._work: tuple | None = None
         self._args: tuple | None = None
 
     def resize(self) -> PETSc.Mat:
-        """A new matrix of the system's current size (the old one is destroyed)."""
-        if self.mat is not None:
-            self.mat.destroy()
+        """A new matrix of the system's current size (the old one is destroyed). Collective."""
+        self._free()
         sys, d = self.system, self.grid.dim
         n, n_global = sys.n_local * d, sys.n_nodes * d
         mat = PETSc.Mat().createPython(((n, n_global), (n, n_global)), self, comm=self.grid.comm)
@@ -175,6 +214,13 @@ class HessianOperator:
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         mat.setOption(PETSc.Mat.Option.SPD, True)
         self.mat = mat
+        active = sys.create_vec()
+        slots = PETSc.Vec().createSeq(sys.slot_global.shape[0] * d, bsize=d, comm=PETSc.COMM_SELF)
+        dofs = (sys.slot_global[:, None] * d + np.arange(d)).ravel().astype(PETSc.IntType)
+        index = PETSc.IS().createGeneral(dofs, comm=PETSc.COMM_SELF)
+        scatter = PETSc.Scatter().create(active, index, slots, None)
+        index.destroy()
+        self._work = (active, slots, slots.duplicate(), scatter)
         return mat
 
     def set_particles(
@@ -191,45 +237,51 @@ class HessianOperator:
         self._args = (Hq, Fn, vol0, dt, x)
         self._fixed = fixed
 
-    def _particle_part(self, kernel, u: np.ndarray | None, out: np.ndarray) -> None:
-        """out ← the active DOFs of ``kernel``'s grid sum (over ``u`` on the grid, if any)."""
-        grid, sys = self.grid, self.system
-        if u is not None:
-            sys.to_grid(u, self._u)
-            grid.da.globalToLocal(self._u, self._u_local)
-        self._f_local.zeroEntries()
+    def _particle_part(self, kernel, u: np.ndarray | None, out: PETSc.Vec) -> None:
+        """out ← ``kernel``'s sum over the particles (of the direction ``u``, if any), added
+        over the slots of every rank. Collective."""
+        sys, d = self.system, self.grid.dim
+        active, u_slots, f_slots, scatter = self._work
         Hq, Fn, vol0, dt, x = self._args
-        target = self._f_local.getArray().reshape(-1, grid.dim)
+        f_slots.zeroEntries()
+        f = f_slots.getArray().reshape(-1, d)
+        common = (Hq, Fn, vol0, dt, x, self.grid.inv_dx, sys.origin, sys.strides, sys.node_slot)
         if u is None:
-            kernel(Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, target)
+            kernel(*common, f)
         else:
-            u_grid = self._u_local.getArray(readonly=True).reshape(-1, grid.dim)
-            kernel(Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, u_grid, target)
-        self._f.zeroEntries()
-        grid.da.localToGlobal(self._f_local, self._f, addv=PETSc.InsertMode.ADD)
-        sys.from_grid(self._f, out)
+            active.getArray()[:] = u
+            scatter.scatter(active, u_slots, PETSc.InsertMode.INSERT, PETSc.ScatterMode.FORWARD)
+            kernel(*common, u_slots.getArray(readonly=True).reshape(-1, d), f)
+        out.zeroEntries()
+        scatter.scatter(f_slots, out, PETSc.InsertMode.ADD, PETSc.ScatterMode.REVERSE)
 
     def mult(self, mat: PETSc.Mat, X: PETSc.Vec, Y: PETSc.Vec) -> None:
         """Y ← H X. Collective."""
         x = X.getArray(readonly=True)
         u = x.copy()
         u[self._fixed] = 0.0
+        self._particle_part(apply_hessian, u, Y)
         y = Y.getArray()
-        self._particle_part(apply_hessian, u, y)
         y += self.system.dof_mass * u
         y[self._fixed] = x[self._fixed]
 
     def getDiagonal(self, mat: PETSc.Mat, D: PETSc.Vec) -> None:
         """D ← diag(H) (petsc4py's name for the method). Collective."""
+        self._particle_part(hessian_diagonal, None, D)
         diag = D.getArray()
-        self._particle_part(hessian_diagonal, None, diag)
         diag += self.system.dof_mass
         diag[self._fixed] = 1.0
 
-    def close(self) -> None:
-        """Free the work vectors and the matrix (not ``destroy``: petsc4py calls a context's
-        ``destroy(mat)`` when its matrix is destroyed)."""
-        for vec in (self._u, self._u_local, self._f, self._f_local):
-            vec.destroy()
+    def _free(self) -> None:
+        if self._work is not None:
+            for obj in self._work:
+                obj.destroy()
+            self._work = None
         if self.mat is not None:
             self.mat.destroy()
+            self.mat = None
+
+    def close(self) -> None:
+        """Free the matrix and work vectors (not ``destroy``: petsc4py calls a context's
+        ``destroy(mat)`` when its matrix is destroyed)."""
+        self._free()
