@@ -288,7 +288,7 @@ def run_implicit_benchmark(
     )
     head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
             f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'nt/fp':>6}"
-            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>6}"
+            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>9}"
             f"{'op':>4}")  # fmt: skip
     print(head)
     for r in records:
@@ -301,7 +301,7 @@ def run_implicit_benchmark(
             f"{r['newton_per_solve']:>6.1f}{r['ksp_per_newton']:>7.1f}"
             f"{r['objective_per_newton']:>7.1f}{contraction:>6}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"
-            f"{r['implicit_cfl']:>6.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
+            f"{r['implicit_cfl']:>9.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")
