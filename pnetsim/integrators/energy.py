@@ -116,6 +116,7 @@ class RelaxedEnergy:
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
         self.outside = 0
+        self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last network pass
 
     def begin(self, state: np.ndarray) -> None:
         """No-op: h comes with each expansion point."""
@@ -123,6 +124,7 @@ class RelaxedEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """Set the expansion point: h ← state of Z(F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the
         per-particle μ_s (``regularize = "plastic"``: only where Z(F₀) ≠ F₀)."""
+        self._evaluated = None  # the network's values belong to the old expansion point
         self.F0 = F0.copy()
         Z, h = F0.copy(), state.copy()
         tau = np.empty_like(F0)
@@ -140,16 +142,24 @@ class RelaxedEnergy:
             self.mu = np.where(moved, self.mu_s, 0.0)
             self.yielding = int(moved.sum())
 
+    def _network(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(NN, ∂NN/∂F) at ``F``: one network pass gives both, and SNES asks for E and ∇E at
+        every iterate, so the last pass is reused while ``F`` and the expansion point stay."""
+        last = self._evaluated
+        if last is None or not np.array_equal(last[0], F):
+            last = self._evaluated = (F.copy(), *self.network.gradient(F, self.F0, self.h))
+        return last[1], last[2]
+
     def _nn_stress(self, F: np.ndarray) -> np.ndarray:
         if self.network is None:
             return self.model.first_piola(F)
-        return self.network.gradient(F, self.F0, self.h)[1]
+        return self._network(F)[1]
 
     def density(self, F: np.ndarray) -> np.ndarray:
         if self.network is None:
             nn = self.model.energy_density(F)
         else:
-            nn = self.network.gradient(F, self.F0, self.h)[0]
+            nn = self._network(F)[0]
         dF = F - self.F0
         return (
             nn

@@ -401,6 +401,39 @@ def test_relaxed_energy_is_exact_at_the_expansion_point(material):
     np.testing.assert_array_equal(energy.h, h)
 
 
+def test_one_network_pass_serves_the_energy_and_the_stress_at_the_same_f(tmp_path):
+    """SNES asks for E and ∇E at every iterate: the network runs once per F and expansion
+    point, and the cached values are the uncached ones."""
+    from pnetsim.constitutive import parse_material
+    from pnetsim.nn import load_energy, random_energy
+
+    model = parse_material("m", SAND, 2)
+    network = load_energy(random_energy(model, tmp_path / "random.pt"), model)
+    calls = []
+    gradient = network.gradient
+    network.gradient = lambda *a: calls.append(1) or gradient(*a)
+    rng = np.random.default_rng(2)
+    F0 = np.eye(2) + 0.05 * rng.standard_normal((50, 2, 2))
+    energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
+    energy.expand(F0, model.initial_state(50))
+    F = F0 + 0.01 * rng.standard_normal(F0.shape)
+    first = len(calls)
+    psi, P = energy.density(F), energy.stress(F)
+    assert len(calls) == first + 1
+    nn, dnn = gradient(F, energy.F0, energy.h)
+    dF = F - energy.F0
+    np.testing.assert_array_equal(
+        psi, nn - np.einsum("qij,qij->q", energy.L, F) + 0.5 * energy.mu * (dF * dF).sum((1, 2))
+    )
+    np.testing.assert_array_equal(P, dnn - energy.L + energy.mu[:, None, None] * dF)
+    energy.stress(F + 1e-3)  # another F
+    assert len(calls) == first + 2
+    energy.expand(F, model.initial_state(50))  # a new expansion point: F + 1e-3 is evaluated anew
+    before = len(calls)
+    energy.density(F + 1e-3)
+    assert len(calls) == before + 1
+
+
 def _column(dim: int = 2, **integrator) -> dict:
     return scene_dict(
         dim,

@@ -1,6 +1,7 @@
 """Training: samples cover the box, the loss goes down, the result is a valid model file."""
 
 import numpy as np
+import pytest
 import torch
 
 from pnetsim.constitutive import DruckerPrager, StVKHencky
@@ -73,3 +74,15 @@ def test_ranges_from_a_run_use_the_material_s_recorded_F_and_state(tmp_path):
     a, b = r.hardening["log_jp"]
     assert -0.6 <= a < -0.58 and 0.08 < b <= 0.1  # material 0's log_jp = 5 is not counted
     assert r.box == 0.2
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_principal_log_stretches_are_the_logs_of_the_singular_values(dim):
+    """Reflections included (the compiled SVD signs the last value; the stretches are |σ|)."""
+    rng = np.random.default_rng(4)
+    F = np.eye(dim) + 0.3 * rng.standard_normal((200, dim, dim))
+    F[::3, 0] *= -1.0  # det F < 0
+    F[1] = np.diag([2.0] + [1e-9] * (dim - 1))  # floored at 1e-6
+    expected = np.log(np.maximum(np.linalg.svd(F, compute_uv=False), 1e-6))
+    np.testing.assert_allclose(np.sort(principal_log_stretches(F), 1), np.sort(expected, 1),
+                               rtol=0, atol=1e-12)  # fmt: skip
