@@ -19,8 +19,9 @@ Plastic materials use the relaxed energy Ψ(F; F₀, h) (``energy.RelaxedEnergy`
 
 repeats until max_i φ_i |Δv_i| ≤ ``tolerance · U`` in an iteration (``[integrator]``), with
 φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) the share of node i's cell that material fills and
-U = max(max_i |v*_i|, |g| Δt) (``criterion = "velocity"``: φ_i = 1). Newton stops on the same
-criterion (or PETSc's rtol/atol on ‖∇E‖, or its max_it). Walls: sticky and slip components
+U = max(max_i |v*_i|, |g| Δt) (``criterion = "velocity"``: φ_i = 1), Δv_i counting the whole
+Newton step where the line search shortened it. Newton stops on the same criterion applied to
+its undamped step (or PETSc's rtol/atol on ‖∇E‖, or its max_it). Walls: sticky and slip components
 are held at zero (identity rows); separating walls are an active set, updated between solves:
 a component moving into its wall is held, a held one whose reaction pulls away from the wall
 (∂E/∂v_n of the allowed sign) is released. Wall friction is applied to the solved velocities,
@@ -271,20 +272,21 @@ class ImplicitIntegrator(ParticleGridStages):
         self.snes.setJacobian(self.potential.hessian, mat, mat)
 
     def _converged(self, snes: PETSc.SNES, its: int, norms: tuple[float, float, float]) -> int:
-        """Velocity criterion: the last step changed no nodal velocity by more than vtol;
-        or PETSc's ‖∇E‖ tests (``-snes_rtol``, ``-snes_atol``), capped by ``-snes_max_it``."""
+        """Velocity criterion: the last Newton step, undamped, changes no nodal velocity by
+        more than vtol (a step the line search shortened says nothing about the distance to
+        the minimizer); or PETSc's ‖∇E‖ tests (``-snes_rtol``, ``-snes_atol``), capped by
+        ``-snes_max_it``."""
         _, _, fnorm = norms
         rtol, atol, _, max_it = snes.getTolerances()
         if not np.isfinite(fnorm):
             return _R.DIVERGED_FNORM_NAN
-        x = snes.getSolution().getArray(readonly=True)
         if its == 0:
-            self._fnorm0, self._x_prev = fnorm, x.copy()
+            self._fnorm0 = fnorm
             return _R.CONVERGED_FNORM_ABS if fnorm <= atol else _R.ITERATING
         if self._one_newton:  # nesting = "newton": F₀ moves after every Newton step
             return _R.CONVERGED_ITS
-        step = self._change(x, self._x_prev)
-        self._x_prev[:] = x
+        # The search direction Y (x_new = x_old − λ Y): SNES keeps it unscaled.
+        step = self._change(snes.getSolutionUpdate().getArray(readonly=True), 0.0)
         if step <= self._vtol:
             return _R.CONVERGED_SNORM_RELATIVE
         if fnorm <= atol:
@@ -411,13 +413,13 @@ class ImplicitIntegrator(ParticleGridStages):
         volume = self._vol.getArray(readonly=True)[self.system.owned_nodes]
         return np.repeat(np.minimum(volume / grid.dx**grid.dim, 1.0), grid.dim)
 
-    def _weighted(self, x: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    def _weighted(self, x: np.ndarray, previous: np.ndarray | float) -> np.ndarray:
         """Per DOF, the change that ``tolerance`` bounds: |Δv_i| (``criterion = "velocity"``)
         or φ_i |Δv_i| (``"volume"``)."""
         dx = np.abs(x - previous)
         return dx if self._weight is None else self._weight * dx
 
-    def _change(self, x: np.ndarray, previous: np.ndarray) -> float:
+    def _change(self, x: np.ndarray, previous: np.ndarray | float) -> float:
         """The largest weighted nodal change between two velocity iterates. Collective."""
         return _global_max_abs(self._weighted(x, previous), self.grid.comm)
 
@@ -495,6 +497,9 @@ class ImplicitIntegrator(ParticleGridStages):
                     break
                 continue
             change = self._change(x, start)
+            if self._one_newton and self.snes.getIterationNumber() > 0:
+                # a shortened Newton step moves x less than it has to go
+                change = max(change, self._change(self.snes.getSolutionUpdate().getArray(), 0.0))
             if last_change:
                 self.contraction.append(change / last_change)
             previous_change, last_change = last_change, change

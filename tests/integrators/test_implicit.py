@@ -342,6 +342,42 @@ def test_a_petsc_error_in_the_solve_stops_naming_the_step():
     imp.destroy()
 
 
+def test_a_step_the_line_search_shortened_does_not_stop_newton():
+    """The velocity criterion bounds the undamped Newton step: damping every step to 5 %
+    (a stand-in for a backtracking line search) must reach the undamped solve's velocities."""
+    data = _drop(dt=5e-3, tolerance=1e-3)
+    runs = []
+    for damping in ("1.0", "0.05"):
+        with petsc_options(snes_linesearch_type="basic", snes_linesearch_damping=damping,
+                           snes_max_it="1000"):  # fmt: skip
+            scene, imp = build(data, comm=MPI.COMM_SELF)
+            imp.particles.F[:] = 1.05 * np.eye(2)  # stretched: its first step springs back
+            imp.step(scene.integrator.dt)
+        runs.append((imp.particles.v.copy(), imp.stats["newton"]))
+        imp.destroy()
+    (v_full, n_full), (v_damped, n_damped) = runs
+    scale = np.abs(v_full).max()
+    assert n_damped > 10 * n_full, (n_full, n_damped)  # 147 against 4
+    # Stopping on the damped change λ|Y| instead leaves 20× the tolerance: 8e-3 here.
+    assert np.abs(v_damped - v_full).max() < 2e-3 * scale
+
+
+def test_a_shortened_newton_step_does_not_end_the_f0_loop():
+    """The same for the F₀ loop, whose iterations are single Newton steps by default."""
+    data = _column(tolerance=1e-3, max_fixed_point_iterations=400)
+    runs = []
+    for damping in ("1.0", "0.05"):
+        with petsc_options(snes_linesearch_type="basic", snes_linesearch_damping=damping):
+            scene, imp = build(data, comm=MPI.COMM_SELF)
+            for _ in range(3):
+                imp.step(scene.integrator.dt)
+        runs.append((imp.particles.v.copy(), imp.stats["fixed_point"]))
+        imp.destroy()
+    (v_full, n_full), (v_damped, n_damped) = runs
+    assert n_damped > n_full
+    assert np.abs(v_damped - v_full).max() < 2e-3 * np.abs(v_full).max()
+
+
 @pytest.mark.parametrize("matrix_free", ["true", "false"])
 def test_newton_converges_quadratically_with_the_exact_hessian(matrix_free):
     """Exact linear solves: LU on the assembled matrix, or CG to round-off on the operator."""
@@ -522,10 +558,10 @@ def test_condensed_von_mises_is_the_f0_loop_fixed_point_in_one_solve():
 def test_designs_reach_the_same_step(nesting, anderson):
     """F₀ loop around solves or around Newton steps, plain or Anderson-mixed: one fixed point."""
     ref_scene, ref = build(
-        _column(tolerance=1e-8, max_fixed_point_iterations=400), comm=MPI.COMM_SELF
+        _column(tolerance=1e-7, max_fixed_point_iterations=400), comm=MPI.COMM_SELF
     )
     scene, imp = build(
-        _column(tolerance=1e-8, nesting=nesting, anderson_depth=anderson,
+        _column(tolerance=1e-7, nesting=nesting, anderson_depth=anderson,
                 max_fixed_point_iterations=400),
         comm=MPI.COMM_SELF,
     )  # fmt: skip
@@ -594,7 +630,7 @@ def test_the_fixed_point_monitor_prints_each_iteration_and_the_dofs_above_tolera
 def test_the_volume_criterion_reaches_the_same_step_when_tight():
     """Both criteria bound the same fixed point: at a tight tolerance they agree."""
     runs = [
-        build(_column(tolerance=1e-9, criterion=c, max_fixed_point_iterations=400),
+        build(_column(tolerance=1e-7, criterion=c, max_fixed_point_iterations=400),
               comm=MPI.COMM_SELF)
         for c in ("velocity", "volume")
     ]  # fmt: skip
@@ -628,7 +664,7 @@ def test_matrix_free_and_assembled_newton_reach_the_same_steps():
 @pytest.mark.mpi
 def test_one_and_two_ranks_agree_to_the_solver_tolerance():
     comm = MPI.COMM_WORLD
-    data = _column(tolerance=1e-9)
+    data = _column(tolerance=1e-7)  # above the energy line search's resolution (docs/scenes.md)
     data["bodies"][0].update(lower=[0.42, 3 / 32], upper=[0.62, 0.4])  # across the split
     scene, serial = build(data, comm=MPI.COMM_SELF)
     _, par = build(data, comm=comm)
