@@ -9,7 +9,9 @@ The solve minimizes E(v) over the grid velocities of the nodes with mass
 (``potential.IncrementalPotential``; nodes of negligible mass keep their predicted velocity,
 ``assembly.system.NEGLIGIBLE_MASS``) with PETSc SNES: the objective is E (so the line search
 decreases the energy), the function ∇E, the Jacobian the SPD-projected Hessian. Defaults:
-``newtonls`` with the ``bt`` line search, CG + GAMG (block size d, rigid-body near-null space).
+``newtonls`` with the ``bt`` line search, CG + GAMG (block size d, rigid-body near-null space)
+on the assembled Hessian, or, where the implicit CFL number c Δt / Δx is small, CG + Jacobi on
+the Hessian applied matrix-free (``assembly.operator``, ``-pnetsim_matrix_free``).
 They are set in code, then ``setFromOptions()``: every ``-snes_*``, ``-ksp_*``, ``-pc_*`` option
 works as PETSc users type it (the SNES has no prefix).
 
@@ -21,11 +23,11 @@ repeats until max_i φ_i |Δv_i| ≤ ``tolerance · U`` in an iteration (``[inte
 φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) the share of node i's cell that material fills and
 U = max(max_i |v*_i|, |g| Δt) (``criterion = "velocity"``: φ_i = 1), Δv_i counting the whole
 Newton step where the line search shortened it. Newton stops on the same criterion applied to
-its undamped step (or PETSc's rtol/atol on ‖∇E‖, or its max_it). Walls: sticky and slip components
-are held at zero (identity rows); separating walls are an active set, updated between solves:
-a component moving into its wall is held, a held one whose reaction pulls away from the wall
-(∂E/∂v_n of the allowed sign) is released. Wall friction is applied to the solved velocities,
-as in the explicit step.
+its undamped step (or PETSc's rtol/atol on ‖∇E‖, or its max_it). Walls: sticky and slip
+components are held at zero (identity rows); separating walls are an active set, updated
+between solves: a component moving into its wall is held, a held one whose reaction pulls away
+from the wall (∂E/∂v_n of the allowed sign) is released. Wall friction is applied to the
+solved velocities, as in the explicit step.
 
 Newton starts from v* + Δt ā (``initial_guess = "previous"``): ā is the P2G of the
 acceleration each particle took from internal and wall forces in its last step
