@@ -13,10 +13,11 @@ F₀ iterations per step, Newton iterations per solve, KSP iterations per Newton
 objective evaluations (line search) per Newton iteration, the median F₀ contraction factor,
 the cutbacks (steps that failed and were retried), the growth of peak memory per particle
 once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wall-time
-split by stage; ``mat``: how often the active set changed and the matrix and its pattern
-were rebuilt in the timed steps; ``cfl``: the implicit CFL number c Δt / Δx, which picks the
-Newton matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG;
-``-pnetsim_matrix_free``). Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
+split by stage; ``mat``: how often the matrix and its pattern were rebuilt in the timed
+steps (each time the active set changed; 0 matrix-free, where nothing is assembled);
+``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton matrix (``op``: ``mf``
+applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG; ``-pnetsim_matrix_free``).
+Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
 resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
 ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
 of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
