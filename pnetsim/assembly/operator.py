@@ -202,6 +202,7 @@ class HessianOperator:
         self.mat: PETSc.Mat | None = None
         self._work: tuple | None = None
         self._args: tuple | None = None
+        self._fixed: np.ndarray | None = None
 
     def resize(self) -> PETSc.Mat:
         """A new matrix of the system's current size (the old one is destroyed). Collective."""

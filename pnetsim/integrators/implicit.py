@@ -287,9 +287,7 @@ class ImplicitIntegrator(ParticleGridStages):
             return _R.CONVERGED_FNORM_ABS if fnorm <= atol else _R.ITERATING
         if self._one_newton:  # nesting = "newton": F₀ moves after every Newton step
             return _R.CONVERGED_ITS
-        # The search direction Y (x_new = x_old − λ Y): SNES keeps it unscaled.
-        step = self._change(snes.getSolutionUpdate().getArray(readonly=True), 0.0)
-        if step <= self._vtol:
+        if self._newton_step() <= self._vtol:
             return _R.CONVERGED_SNORM_RELATIVE
         if fnorm <= atol:
             return _R.CONVERGED_FNORM_ABS
@@ -425,6 +423,11 @@ class ImplicitIntegrator(ParticleGridStages):
         """The largest weighted nodal change between two velocity iterates. Collective."""
         return _global_max_abs(self._weighted(x, previous), self.grid.comm)
 
+    def _newton_step(self) -> float:
+        """The largest weighted nodal change of the last Newton step, undamped: the search
+        direction Y (x_new = x_old − λ Y), which SNES keeps unscaled. Collective."""
+        return self._change(self.snes.getSolutionUpdate().getArray(readonly=True), 0.0)
+
     def _print_iteration(self, x, start, change: float, moved_walls: bool) -> None:
         """``-pnetsim_fixed_point_monitor``: the iteration's change and how many DOFs exceed
         the tolerance. Collective."""
@@ -501,7 +504,7 @@ class ImplicitIntegrator(ParticleGridStages):
             change = self._change(x, start)
             if self._one_newton and self.snes.getIterationNumber() > 0:
                 # a shortened Newton step moves x less than it has to go
-                change = max(change, self._change(self.snes.getSolutionUpdate().getArray(), 0.0))
+                change = max(change, self._newton_step())
             if last_change:
                 self.contraction.append(change / last_change)
             previous_change, last_change = last_change, change
