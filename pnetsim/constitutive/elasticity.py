@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-from pnetsim.constitutive.model import ConstitutiveModel, lame_parameters
+from pnetsim.constitutive.model import ConstitutiveModel, lame_parameters, piola_row
 from pnetsim.constitutive.svd import svd, svd2, svd3_row
 
 #: Floor on principal stretches inside log strains (Hencky models and their plasticity).
@@ -99,6 +99,42 @@ def _hencky_tau_3d(F, out, mu, lam):
 
 
 @njit(cache=True)
+def _hencky_energy_piola_2d(F, psi, P, mu, lam):
+    """psi[q] ← μ‖l‖² + ½λ(tr l)², P[q] ← τ F⁻ᵀ: one SVD for both (``energy_and_stress``)."""
+    for q in range(F.shape[0]):
+        u00, u01, u10, u11, s0, s1, _, _, _, _ = svd2(
+            F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
+        )
+        l0, l1 = math.log(max(abs(s0), SIGMA_MIN)), math.log(max(abs(s1), SIGMA_MIN))
+        tr = l0 + l1
+        psi[q] = mu * (l0 * l0 + l1 * l1) + 0.5 * lam * tr * tr
+        t0, t1 = 2.0 * mu * l0 + lam * tr, 2.0 * mu * l1 + lam * tr
+        a = u00 * u00 * t0 + u01 * u01 * t1  # τ = U diag(t) Uᵀ
+        b = u00 * u10 * t0 + u01 * u11 * t1
+        c = u10 * u10 * t0 + u11 * u11 * t1
+        f00, f01, f10, f11 = F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
+        det = f00 * f11 - f01 * f10  # P = τ cof(F) / det F, as ``piola_row``
+        inv = 1.0 / det if det != 0.0 else 0.0
+        P[q, 0, 0] = (a * f11 - b * f01) * inv
+        P[q, 0, 1] = (b * f00 - a * f10) * inv
+        P[q, 1, 0] = (b * f11 - c * f01) * inv
+        P[q, 1, 1] = (c * f00 - b * f10) * inv
+
+
+@njit(cache=True)
+def _hencky_energy_piola_3d(F, psi, P, mu, lam):
+    for q in range(F.shape[0]):
+        r = svd3_row(F, q)
+        l0 = math.log(max(abs(r[9]), SIGMA_MIN))
+        l1 = math.log(max(abs(r[10]), SIGMA_MIN))
+        l2 = math.log(max(abs(r[11]), SIGMA_MIN))
+        tr = l0 + l1 + l2
+        psi[q] = mu * (l0 * l0 + l1 * l1 + l2 * l2) + 0.5 * lam * tr * tr
+        tau_hencky3(P, q, r, l0, l1, l2, mu, lam)
+        piola_row(P, F, q, P)
+
+
+@njit(cache=True)
 def _det(F, q, d):
     if d == 2:
         return F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
@@ -142,6 +178,27 @@ def neo_hookean_tau_row(F, q, out, mu, lam, borden):
                 v += diag
             out[q, i, j] = v
             out[q, j, i] = v
+
+
+@njit(cache=True)
+def _neo_hookean_energy_piola(F, psi, P, mu, lam, borden):
+    """psi[q] ← ψ(F[q]), P[q] ← τ F⁻ᵀ of ``NeoHookean`` (``NeoHookeanBorden`` if ``borden``)."""
+    d = F.shape[1]
+    kappa = 2.0 / 3.0 * mu + lam
+    for q in range(F.shape[0]):
+        jc = max(_det(F, q, d), J_MIN)
+        trc = 0.0
+        for i in range(d):
+            for j in range(d):
+                trc += F[q, i, j] * F[q, i, j]
+        logj = math.log(jc)
+        if borden:
+            dev = 0.5 * mu * (jc ** (-2.0 / d) * trc - d)
+            psi[q] = dev + 0.5 * kappa * (0.5 * (jc * jc - 1.0) - logj)
+        else:
+            psi[q] = 0.5 * mu * (trc - d) - mu * logj + 0.5 * lam * logj * logj
+        neo_hookean_tau_row(F, q, P, mu, lam, borden)
+        piola_row(P, F, q, P)
 
 
 # --------------------------------------------------------------------------- models
@@ -248,6 +305,13 @@ class StVKHencky(ElasticModel):
         eps = np.log(np.maximum(np.abs(svd(F)[1]), SIGMA_MIN))
         return self._mu * (eps**2).sum(axis=1) + 0.5 * self._lam * eps.sum(axis=1) ** 2
 
+    def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        check_batch(F, self.dim)
+        psi, P = np.empty(F.shape[0]), np.empty_like(F)
+        kernel = _hencky_energy_piola_2d if self.dim == 2 else _hencky_energy_piola_3d
+        kernel(F, psi, P, self._mu, self._lam)
+        return psi, P
+
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         eps = np.log(np.maximum(np.abs(sigma), SIGMA_MIN))
         return 2.0 * self._mu * eps + self._lam * eps.sum(axis=1, keepdims=True)
@@ -274,6 +338,12 @@ class NeoHookean(ElasticModel):
         logj = np.log(_jc(F))
         trc = np.einsum("nij,nij->n", F, F)
         return 0.5 * self._mu * (trc - self.dim) - self._mu * logj + 0.5 * self._lam * logj**2
+
+    def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        check_batch(F, self.dim)
+        psi, P = np.empty(F.shape[0]), np.empty_like(F)
+        _neo_hookean_energy_piola(F, psi, P, self._mu, self._lam, False)
+        return psi, P
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         logj = np.log(np.maximum(np.prod(sigma, axis=1, keepdims=True), J_MIN))
@@ -303,6 +373,12 @@ class NeoHookeanBorden(ElasticModel):
         trb = np.einsum("nij,nij->n", F, F)
         dev = 0.5 * self._mu * (J ** (-2.0 / self.dim) * trb - self.dim)
         return dev + 0.5 * self.kappa * (0.5 * (J**2 - 1.0) - np.log(J))
+
+    def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        check_batch(F, self.dim)
+        psi, P = np.empty(F.shape[0]), np.empty_like(F)
+        _neo_hookean_energy_piola(F, psi, P, self._mu, self._lam, True)
+        return psi, P
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         d = self.dim

@@ -23,35 +23,41 @@ STATE_FIELDS: tuple[str, ...] = ("log_jp", "plastic_strain")
 LOG_JP, PLASTIC_STRAIN = 0, 1
 
 
+@nb.njit(cache=True, inline="always")
+def piola_row(tau, F, q, out):
+    """out[q] = τ_q F_q⁻ᵀ = τ_q cof(F_q) / det F_q (2D, 3D); 0 where det F_q = 0. ``out`` may
+    be ``tau`` (each row of τ is read before it is written)."""
+    if F.shape[1] == 2:
+        det = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
+        inv = 1.0 / det if det != 0.0 else 0.0
+        c00, c01, c10, c11 = F[q, 1, 1], -F[q, 1, 0], -F[q, 0, 1], F[q, 0, 0]
+        for i in range(2):
+            t0, t1 = tau[q, i, 0], tau[q, i, 1]
+            out[q, i, 0] = (t0 * c00 + t1 * c10) * inv
+            out[q, i, 1] = (t0 * c01 + t1 * c11) * inv
+        return
+    c00 = F[q, 1, 1] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 1]
+    c01 = F[q, 1, 2] * F[q, 2, 0] - F[q, 1, 0] * F[q, 2, 2]
+    c02 = F[q, 1, 0] * F[q, 2, 1] - F[q, 1, 1] * F[q, 2, 0]
+    c10 = F[q, 2, 1] * F[q, 0, 2] - F[q, 2, 2] * F[q, 0, 1]
+    c11 = F[q, 2, 2] * F[q, 0, 0] - F[q, 2, 0] * F[q, 0, 2]
+    c12 = F[q, 2, 0] * F[q, 0, 1] - F[q, 2, 1] * F[q, 0, 0]
+    c20 = F[q, 0, 1] * F[q, 1, 2] - F[q, 0, 2] * F[q, 1, 1]
+    c21 = F[q, 0, 2] * F[q, 1, 0] - F[q, 0, 0] * F[q, 1, 2]
+    c22 = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
+    det = F[q, 0, 0] * c00 + F[q, 0, 1] * c01 + F[q, 0, 2] * c02
+    inv = 1.0 / det if det != 0.0 else 0.0
+    for i in range(3):
+        t0, t1, t2 = tau[q, i, 0], tau[q, i, 1], tau[q, i, 2]
+        out[q, i, 0] = (t0 * c00 + t1 * c10 + t2 * c20) * inv
+        out[q, i, 1] = (t0 * c01 + t1 * c11 + t2 * c21) * inv
+        out[q, i, 2] = (t0 * c02 + t1 * c12 + t2 * c22) * inv
+
+
 @nb.njit(cache=True)
 def _piola_from_kirchhoff(tau, F, out):
-    """out[q] = τ_q F_q⁻ᵀ by the adjugate (2D, 3D); F is not inverted where det F = 0."""
-    d = F.shape[1]
     for q in range(F.shape[0]):
-        if d == 2:
-            det = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
-            inv = 1.0 / det if det != 0.0 else 0.0
-            # F⁻ᵀ = cof(F)/det
-            c00, c01, c10, c11 = F[q, 1, 1], -F[q, 1, 0], -F[q, 0, 1], F[q, 0, 0]
-            for i in range(2):
-                t0, t1 = tau[q, i, 0], tau[q, i, 1]
-                out[q, i, 0] = (t0 * c00 + t1 * c10) * inv
-                out[q, i, 1] = (t0 * c01 + t1 * c11) * inv
-        else:
-            c = np.empty((3, 3))
-            for i in range(3):
-                i1, i2 = (i + 1) % 3, (i + 2) % 3
-                for j in range(3):
-                    j1, j2 = (j + 1) % 3, (j + 2) % 3
-                    c[i, j] = F[q, i1, j1] * F[q, i2, j2] - F[q, i1, j2] * F[q, i2, j1]
-            det = F[q, 0, 0] * c[0, 0] + F[q, 0, 1] * c[0, 1] + F[q, 0, 2] * c[0, 2]
-            inv = 1.0 / det if det != 0.0 else 0.0
-            for i in range(3):
-                for j in range(3):
-                    acc = 0.0
-                    for k in range(3):
-                        acc += tau[q, i, k] * c[k, j]
-                    out[q, i, j] = acc * inv
+        piola_row(tau, F, q, out)
 
 
 def piola_from_kirchhoff(tau: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -107,6 +113,11 @@ class ConstitutiveModel(abc.ABC):
     def first_piola(self, F: np.ndarray) -> np.ndarray:
         """First Piola-Kirchhoff stress P = ∂ψ/∂F = τ F⁻ᵀ."""
         return piola_from_kirchhoff(self.kirchhoff(F), F)
+
+    def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ψ(F), P(F)) together (``energy_density``, ``first_piola``); a model whose two
+        share their work (an SVD) computes them in one pass."""
+        return self.energy_density(F), self.first_piola(F)
 
     def initial_state(self, n: int) -> np.ndarray:
         """State of ``n`` freshly sampled particles, ``(n, len(STATE_FIELDS))`` (zeros unless the

@@ -27,12 +27,27 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numba as nb
 import numpy as np
 
 from pnetsim.constitutive.model import ConstitutiveModel, piola_from_kirchhoff
 
 HessianKind = Literal["elastic", "network"]
 Regularize = Literal["plastic", "all"]
+
+
+@nb.njit(cache=True)
+def _relax(F, F0, L, mu, psi, P):
+    """psi[q] += μ_q ½‖F − F₀‖² − L : F and P[q] += μ_q (F − F₀) − L, in place."""
+    d = F.shape[1]
+    for q in range(F.shape[0]):
+        acc = 0.0
+        for i in range(d):
+            for j in range(d):
+                dF = F[q, i, j] - F0[q, i, j]
+                acc += 0.5 * mu[q] * dF * dF - L[q, i, j] * F[q, i, j]
+                P[q, i, j] += mu[q] * dF - L[q, i, j]
+        psi[q] += acc
 
 
 def project_spd(H: np.ndarray) -> np.ndarray:
@@ -55,11 +70,9 @@ class ElasticEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """No-op: elasticity has no expansion point."""
 
-    def density(self, F: np.ndarray) -> np.ndarray:
-        return self.model.energy_density(F)
-
-    def stress(self, F: np.ndarray) -> np.ndarray:
-        return self.model.first_piola(F)
+    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Ψ(F), ∂Ψ/∂F) per particle."""
+        return self.model.energy_and_stress(F)
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         return self.model.energy_hessian(F, project=True)
@@ -84,11 +97,11 @@ class CondensedEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """No-op: W has no expansion point."""
 
-    def density(self, F: np.ndarray) -> np.ndarray:
-        return self.model.condensed_energy(F, self.state)
-
-    def stress(self, F: np.ndarray) -> np.ndarray:
-        return self.model.condensed_stress(F, self.state)
+    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(W(F; qⁿ), G(F)) per particle."""
+        return self.model.condensed_energy(F, self.state), self.model.condensed_stress(
+            F, self.state
+        )
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         return self.model.condensed_hessian(F, self.state, project=True)
@@ -155,20 +168,15 @@ class RelaxedEnergy:
             return self.model.first_piola(F)
         return self._network(F)[1]
 
-    def density(self, F: np.ndarray) -> np.ndarray:
+    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Ψ(F; F₀, h), ∂Ψ/∂F) per particle."""
         if self.network is None:
-            nn = self.model.energy_density(F)
+            psi, P = self.model.energy_and_stress(F)
         else:
-            nn = self._network(F)[0]
-        dF = F - self.F0
-        return (
-            nn
-            - np.einsum("qij,qij->q", self.L, F)
-            + 0.5 * self.mu * np.einsum("qij,qij->q", dF, dF)
-        )
-
-    def stress(self, F: np.ndarray) -> np.ndarray:
-        return self._nn_stress(F) - self.L + self.mu[:, None, None] * (F - self.F0)
+            nn, dnn = self._network(F)
+            psi, P = nn.copy(), dnn.copy()
+        _relax(F, self.F0, self.L, self.mu, psi, P)
+        return psi, P
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         if self.network is not None and self.hessian_kind == "network":

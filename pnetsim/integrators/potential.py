@@ -36,6 +36,7 @@ class IncrementalPotential:
         self._f = grid.create_global()
         self._f_local = grid.create_local()
         self._cached: np.ndarray | None = None
+        self._evaluated_for: np.ndarray | None = None  # the cached x ``psi``, ``P`` belong to
         self._reaction_for: np.ndarray | None = None  # the cached x ``reaction`` belongs to
         self.evaluations = {"objective": 0, "gradient": 0, "hessian": 0}
         #: Assemble the Hessian once per step (and after an active-set change) and keep it:
@@ -61,6 +62,7 @@ class IncrementalPotential:
         self.v_star, self.v_light = v_star, v_light
         self.mass = self.system.dof_mass
         self.F = np.empty_like(particles.F)
+        self.psi = np.empty(particles.F.shape[0])
         self.P = np.empty_like(particles.F)
         for i, sl in groups:
             self.energies[i].begin(particles.state[sl])
@@ -70,7 +72,7 @@ class IncrementalPotential:
         """Constrained active DOFs (bool, active layout); collective (ghost flags)."""
         self.fixed = fixed
         self._fixed_slots = self.system.slot_fixed(fixed.reshape(-1, self.grid.dim))
-        self._cached = self._reaction_for = None
+        self._cached = self._evaluated_for = self._reaction_for = None
         self._assembled_into = None
 
     # ------------------------------------------------------------------------ particles
@@ -100,16 +102,23 @@ class IncrementalPotential:
         """Move every relaxed energy's expansion point to ``F0`` (h from Z(F₀))."""
         for i, sl in self.groups:
             self.energies[i].expand(F0[sl], self.p.state[sl])
-        self._reaction_for = None  # the energy changed
+        self._evaluated_for = self._reaction_for = None  # the energy changed
+
+    def evaluate(self, X: PETSc.Vec) -> None:
+        """``psi``, ``P`` ← Ψ_q, ∂Ψ/∂F_q at F(X): one pass serves both E and ∇E (SNES asks for
+        both at every iterate), kept while ``X`` and the energy stay. Collective."""
+        F = self.deform(X)
+        if self._evaluated_for is not None and self._evaluated_for is self._cached:
+            return
+        for i, sl in self.groups:
+            self.psi[sl], self.P[sl] = self.energies[i].evaluate(F[sl])
+        self._evaluated_for = self._cached
 
     # ------------------------------------------------------------------------ callbacks
     def objective(self, snes: PETSc.SNES, X: PETSc.Vec) -> float:
         with log.stage(log.ENERGY):
-            F = self.deform(X)
-            local = 0.0
-            for i, sl in self.groups:
-                psi = self.energies[i].density(F[sl])
-                local += float(np.dot(self.p.vol0[sl], psi))
+            self.evaluate(X)
+            local = float(np.dot(self.p.vol0, self.psi))
             dv = X.getArray(readonly=True) - self.v_star
             dv[self.fixed] = 0.0
             local += 0.5 * float(np.dot(self.mass * dv, dv))
@@ -120,9 +129,7 @@ class IncrementalPotential:
         """G ← ∇E(X); ``self.reaction`` keeps the unconstrained gradient (wall reactions)."""
         with log.stage(log.ENERGY):
             grid, sys = self.grid, self.system
-            F = self.deform(X)
-            for i, sl in self.groups:
-                self.P[sl] = self.energies[i].stress(F[sl])
+            self.evaluate(X)
             self._f_local.zeroEntries()
             scatter_stress(
                 self.P,

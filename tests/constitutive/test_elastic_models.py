@@ -99,3 +99,19 @@ def test_plastic_models_share_their_elasticity(d: int) -> None:
         ref = ela[model.elasticity]
         assert np.array_equal(model.kirchhoff(F), ref.kirchhoff(F)), name
         assert np.array_equal(model.energy_density(F), ref.energy_density(F)), name
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("name", NAMES)
+def test_energy_and_stress_equal_the_separate_evaluations(d: int, name: str) -> None:
+    """One pass gives ``energy_density`` and ``first_piola``, on inverted and collapsed F too."""
+    model = elastic_models(d)[name]
+    F = deformations(np.random.default_rng(5), 20, d, spread=0.4)
+    F[0, 0] *= -1.0  # inverted
+    F[1] = np.outer(np.arange(1.0, d + 1), np.ones(d))  # rank one: det F = 0
+    psi, P = model.energy_and_stress(F)
+    scale = model.E
+    np.testing.assert_allclose(psi, model.energy_density(F), rtol=1e-13, atol=1e-13 * scale)
+    np.testing.assert_allclose(P, model.first_piola(F), rtol=1e-13, atol=1e-13 * scale)
+    empty = np.zeros((0, d, d))
+    assert model.energy_and_stress(empty)[1].shape == (0, d, d)

@@ -430,16 +430,16 @@ def test_relaxed_energy_is_exact_at_the_expansion_point(material):
     energy.expand(F0, state)
     G = model.target_stress(F0, state)
     scale = np.abs(G).max()
-    assert np.abs(energy.stress(F0) - G).max() <= 1e-10 * scale
+    assert np.abs(energy.evaluate(F0)[1] - G).max() <= 1e-10 * scale
     # and the returned-mapped state is the one Z(F₀) leaves
     h = state.copy()
     model.return_map(F0.copy(), h)
     np.testing.assert_array_equal(energy.h, h)
 
 
-def test_one_network_pass_serves_the_energy_and_the_stress_at_the_same_f(tmp_path):
-    """SNES asks for E and ∇E at every iterate: the network runs once per F and expansion
-    point, and the cached values are the uncached ones."""
+def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
+    """The network runs once per F and expansion point: ``expand`` evaluates it at F₀, where
+    the first iterate after an expansion sits, and the cached values are the uncached ones."""
     from pnetsim.constitutive import parse_material
     from pnetsim.nn import load_energy, random_energy
 
@@ -452,21 +452,23 @@ def test_one_network_pass_serves_the_energy_and_the_stress_at_the_same_f(tmp_pat
     F0 = np.eye(2) + 0.05 * rng.standard_normal((50, 2, 2))
     energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
     energy.expand(F0, model.initial_state(50))
+    assert len(calls) == 1
+    energy.evaluate(F0)
+    assert len(calls) == 1
     F = F0 + 0.01 * rng.standard_normal(F0.shape)
-    first = len(calls)
-    psi, P = energy.density(F), energy.stress(F)
-    assert len(calls) == first + 1
+    psi, P = energy.evaluate(F)
+    assert len(calls) == 2
     nn, dnn = gradient(F, energy.F0, energy.h)
     dF = F - energy.F0
-    np.testing.assert_array_equal(
-        psi, nn - np.einsum("qij,qij->q", energy.L, F) + 0.5 * energy.mu * (dF * dF).sum((1, 2))
-    )
-    np.testing.assert_array_equal(P, dnn - energy.L + energy.mu[:, None, None] * dF)
-    energy.stress(F + 1e-3)  # another F
-    assert len(calls) == first + 2
+    expected = nn - np.einsum("qij,qij->q", energy.L, F) + 0.5 * energy.mu * (dF * dF).sum((1, 2))
+    np.testing.assert_allclose(psi, expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
+    expected = dnn - energy.L + energy.mu[:, None, None] * dF
+    np.testing.assert_allclose(P, expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
+    energy.evaluate(F + 1e-3)  # another F
+    assert len(calls) == 3
     energy.expand(F, model.initial_state(50))  # a new expansion point: F + 1e-3 is evaluated anew
     before = len(calls)
-    energy.density(F + 1e-3)
+    energy.evaluate(F + 1e-3)
     assert len(calls) == before + 1
 
 

@@ -86,6 +86,27 @@ def test_gradient_is_the_derivative_of_the_objective(dim, material):
 
 
 @pytest.mark.mpi
+def test_one_energy_evaluation_serves_e_and_its_gradient_at_an_iterate():
+    """SNES asks for E and ∇E at every iterate: the particles' Ψ and ∂Ψ/∂F are evaluated once
+    per iterate and expansion point, and a new expansion point is seen."""
+    integ = _integrator(2, SAND)
+    pot, energy = integ.potential, integ.potential.energies[0]
+    calls = []
+    evaluate = energy.evaluate
+    energy.evaluate = lambda F: calls.append(1) or evaluate(F)
+    x, g = _random_vec(integ, 1, 0.1), integ.system.create_vec()
+    e = pot.objective(None, x)
+    pot.gradient(None, x, g)
+    assert_all_ranks(len(calls) == 1, f"{len(calls)} evaluations")
+    pot.objective(None, _shifted(x, x, 0.5))
+    assert_all_ranks(len(calls) == 2, f"{len(calls)} evaluations")
+    pot.expand(integ.particles.F + 0.03)
+    moved = pot.objective(None, x)
+    assert_all_ranks(len(calls) == 3 and moved != e, f"{len(calls)} evaluations, E {moved} {e}")
+    integ.destroy()
+
+
+@pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize(
     "material",
