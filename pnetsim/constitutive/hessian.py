@@ -361,15 +361,34 @@ def _project_and_assemble(d, project, U, V, A, W, ls, la, M, T, out, q):
     _assemble(U, V, A, ls, la, d, M, T, out, q)
 
 
-@njit(cache=True, inline="always")
-def _hessian_row(F, q, out, d, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T):
-    """out[q] for one particle; inlined with a literal ``d`` so the small loops unroll."""
-    _load_svd(F, q, d, U, V, sig)
-    if code == HENCKY:
-        _hencky_principal(sig, d, mu, lam, smin, A, ls, la)
+@njit(cache=True)
+def _hencky_batch(F, out, mu, lam, smin, project):
+    U, V, A, W, sig, ls, la, M, T = _scratch()
+    if F.shape[1] == 2:  # a literal d per loop, so the small loops unroll
+        for q in range(F.shape[0]):
+            _load_svd(F, q, 2, U, V, sig)
+            _hencky_principal(sig, 2, mu, lam, smin, A, ls, la)
+            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
     else:
-        _neo_hookean_principal(sig, d, mu, lam, jmin, code == NEO_HOOKEAN_BORDEN, A, ls, la)
-    _project_and_assemble(d, project, U, V, A, W, ls, la, M, T, out, q)
+        for q in range(F.shape[0]):
+            _load_svd(F, q, 3, U, V, sig)
+            _hencky_principal(sig, 3, mu, lam, smin, A, ls, la)
+            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)
+
+
+@njit(cache=True)
+def _neo_hookean_batch(F, out, mu, lam, jmin, borden, project):
+    U, V, A, W, sig, ls, la, M, T = _scratch()
+    if F.shape[1] == 2:
+        for q in range(F.shape[0]):
+            _load_svd(F, q, 2, U, V, sig)
+            _neo_hookean_principal(sig, 2, mu, lam, jmin, borden, A, ls, la)
+            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
+    else:
+        for q in range(F.shape[0]):
+            _load_svd(F, q, 3, U, V, sig)
+            _neo_hookean_principal(sig, 3, mu, lam, jmin, borden, A, ls, la)
+            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)
 
 
 @njit(cache=True)
@@ -388,24 +407,17 @@ def _scratch():
     )
 
 
-@njit(cache=True)
-def energy_hessian_batch(F, out, code, mu, lam, smin, jmin, project):
+def energy_hessian_batch(F, out, code, mu, lam, smin, jmin, project) -> None:
     """out[q] ← ∂²ψ/∂F² (``(N, d², d²)``) of model ``code`` at F[q], PSD-projected if ``project``.
 
-    ``smin``/``jmin`` are elasticity.SIGMA_MIN/J_MIN. Scratch is allocated once per call, not
-    per particle.
+    ``smin``/``jmin`` are elasticity.SIGMA_MIN/J_MIN. One compiled kernel per model family (a
+    kernel that branched on ``code`` per particle ran at half the speed); scratch is allocated
+    once per call, not per particle.
     """
-    U, V, A, W, sig, ls, la, M, T = _scratch()
-    if F.shape[1] == 2:
-        for q in range(F.shape[0]):
-            _hessian_row(
-                F, q, out, 2, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T
-            )
+    if code == HENCKY:
+        _hencky_batch(F, out, mu, lam, smin, project)
     else:
-        for q in range(F.shape[0]):
-            _hessian_row(
-                F, q, out, 3, code, mu, lam, smin, jmin, project, U, V, A, W, sig, ls, la, M, T
-            )
+        _neo_hookean_batch(F, out, mu, lam, jmin, code == NEO_HOOKEAN_BORDEN, project)
 
 
 @njit(cache=True)
