@@ -1,4 +1,6 @@
-"""ns/particle of ``ElasticModel.energy_hessian`` (PSD-projected and raw), 2D and 3D, serial.
+"""ns/particle of ``ElasticModel.energy_hessian`` (PSD-projected and raw), 2D and 3D, serial,
+and of what a Newton iterate's energy evaluation costs: ``energy_density`` + ``first_piola``
+(two passes) against ``energy_and_stress`` (one), where the model has it.
 
 Run: ``.venv/bin/python bench/hessian_bench.py [N]`` (default N = 20000). Deformation gradients
 are ``R₁ exp(diag ε) R₂ᵀ`` with ε ~ N(0, 0.1²) per axis and a 5% volumetric squeeze, so a share
@@ -50,10 +52,24 @@ def main() -> None:
                     best = min(best, time.process_time() - t0)
                 row.append(best / n * 1e9)
             lo = np.linalg.eigvalsh(m.energy_hessian(F[:2000], False))[:, 0]
+            evaluations = {"psi + P": lambda m=m: (m.energy_density(F), m.first_piola(F))}
+            if hasattr(m, "energy_and_stress"):
+                evaluations["one pass"] = lambda m=m: m.energy_and_stress(F)
+            timed = []
+            for name, fn in evaluations.items():
+                fn()
+                best = min(_cpu_seconds(fn) for _ in range(reps))
+                timed.append(f"{name} {best / n * 1e9:6.1f} ns")
             print(
                 f"{d}D {m.elasticity:20s} projected {row[0]:7.1f} ns   raw {row[1]:7.1f} ns"
-                f"   (indefinite: {np.mean(lo < 0) * 100:.0f}%)"
+                f"   (indefinite: {np.mean(lo < 0) * 100:.0f}%)   energy: {', '.join(timed)}"
             )
+
+
+def _cpu_seconds(fn) -> float:
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
 
 
 if __name__ == "__main__":
