@@ -3,7 +3,8 @@
 
     .venv/bin/python bench/assembly_bench.py [--case snow3d] [--repeat 3]
 
-After one implicit step of the case (NN = ψ), so that its active system exists, it times
+After one implicit step of the case (NN = ψ), so that its active system exists (its matrix
+pattern built even where the step was matrix-free), it times
 (median of ``--repeat``): a matrix-pattern rebuild (``ActiveSystem._build_matrix``, what a
 moving body pays every step); PETSc's COO preallocation of the same entries in the row order
 pnetsim uses and in pair-major order (each node pair's d×d block together, the order before
@@ -61,10 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
     integ.step(dt)
     sys_, d = integ.system, grid.dim
+    sys_.matrix()  # the pattern, also where the solve was matrix-free
     n_local, n_global = sys_.n_local * d, sys_.n_nodes * d
     entries = sys_.n_pairs * d * d
 
-    rebuild = _median_seconds(lambda: sys_._build_matrix(n_local, n_global), args.repeat)
+    rebuild = _median_seconds(sys_._build_matrix, args.repeat)
 
     # The same entries in both orders: row order (pnetsim) and pair-major.
     pair_slot = np.repeat(np.arange(sys_.run_start.shape[0] - 1), np.diff(sys_.run_start))
