@@ -4,7 +4,9 @@ A model file is a TorchScript module whose ``forward(F, F0, h)`` takes float64 t
 ``F, F0: (N, d, d)`` and ``h: (N, len(STATE_FIELDS))`` and returns the energy density per
 particle ``(N,)``, saved with the metadata of ``pnetsim.nn.contract``. PlasticityNet files also
 export ``frame(F0)`` and ``energy_in_frame(F, U0, l0, V0, h)``: :class:`EnergyModel` then
-computes F₀'s SVD once per F₀ array (the implicit solver evaluates many F for one F₀).
+computes F₀'s SVD once per F₀ array (the implicit solver evaluates many F for one F₀), with
+pnetsim's compiled SVD where the module's energies in that frame are the ones in its own
+(``frame_agrees``; torch's batched SVD of small matrices is 50x slower).
 
 ``EnergyModel`` returns NN and its derivatives only; the relaxed energy's linear correction and
 μ_s term (docs/method.md §4) are the integrator's. Inputs and outputs are float64 numpy; one
@@ -24,6 +26,7 @@ import numpy as np
 import torch
 
 from pnetsim.constitutive.model import STATE_FIELDS, ConstitutiveModel
+from pnetsim.constitutive.svd import svd
 from pnetsim.nn.contract import (
     FORMAT,
     FORMAT_VERSION,
@@ -38,7 +41,7 @@ from pnetsim.nn.contract import (
     parse_metadata,
 )
 from pnetsim.nn.hessian import is_plasticitynet, plasticitynet_hessian
-from pnetsim.nn.network import PlasticityNet
+from pnetsim.nn.network import SIGMA_FLOOR, PlasticityNet
 from pnetsim.nn.ranges import TrainingRanges, default_ranges, principal_log_stretches
 
 #: The production architecture (``random_energy``, and ``train/plasticitynet.py``'s defaults).
@@ -64,6 +67,17 @@ def _t(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(a if a.flags.writeable else a.copy())
 
 
+def compiled_frame(F0: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``PlasticityNet.frame`` by pnetsim's compiled rotation-signed SVD (the same convention:
+    U₀, V₀ ∈ SO(d), σ descending, the reflection on the last): (U₀, log max(σ, floor), V₀)."""
+    U, S, V = svd(F0)
+    return (
+        torch.from_numpy(U),
+        torch.from_numpy(np.log(np.maximum(S, SIGMA_FLOOR))),
+        torch.from_numpy(V),
+    )
+
+
 @dataclass
 class EnergyModel:
     """A loaded energy, checked against one material; ``scale`` = E_scene / E_model."""
@@ -75,6 +89,7 @@ class EnergyModel:
     scale: float = 1.0
     _f0: np.ndarray | None = field(default=None, repr=False)
     _frame: tuple | None = field(default=None, repr=False)
+    _compiled_frame: bool | None = field(default=None, repr=False)
 
     @property
     def split(self) -> bool:
@@ -83,10 +98,31 @@ class EnergyModel:
     def _frame_of(self, F0: np.ndarray) -> tuple:
         """F₀'s frame, reused while the same F₀ values come back (one SVD per F₀ iterate)."""
         if self._f0 is None or self._f0.shape != F0.shape or not np.array_equal(self._f0, F0):
-            with torch.no_grad():
-                self._frame = tuple(self.module.frame(_t(F0)))
+            if self._compiled_frame is None:
+                self._compiled_frame = self.frame_agrees()
+            self._frame = (compiled_frame if self._compiled_frame else self._module_frame)(F0)
             self._f0 = np.array(F0, dtype=np.float64, copy=True)
         return self._frame
+
+    def _module_frame(self, F0: np.ndarray) -> tuple:
+        with torch.no_grad():
+            return tuple(self.module.frame(_t(F0)))
+
+    def frame_agrees(self, n: int = 64, rtol: float = 1e-12) -> bool:
+        """Whether the module's energies in ``compiled_frame`` are those in its own ``frame``,
+        on ``n`` random F₀ (reflections and a near-repeated pair of singular values among them)
+        and F near each, to ``rtol``. The frames themselves may differ by column signs."""
+        rng = np.random.default_rng(0)
+        d = self.dim
+        F0 = np.eye(d) + 0.2 * rng.standard_normal((n, d, d))
+        F0[: n // 4, 0] *= -1.0
+        F0[n // 4] = np.diag(np.r_[1.1, 1.1 + 1e-9, 0.9][:d])
+        F = _t(F0 + 0.02 * rng.standard_normal(F0.shape))
+        h = _t(np.zeros((n, len(STATE_FIELDS))))
+        with torch.no_grad():
+            mine = self.module.energy_in_frame(F, *compiled_frame(F0), h).numpy()
+            theirs = self.module.energy_in_frame(F, *self._module_frame(F0), h).numpy()
+        return bool(np.allclose(mine, theirs, rtol=rtol, atol=rtol * np.abs(theirs).max()))
 
     def _clamped(self, h: np.ndarray) -> np.ndarray:
         """h with the saturating columns (contract.hardening_saturation: G is the same for every

@@ -40,6 +40,7 @@ def test_shipped_model_meets_its_contract(name):
     F0 = np.broadcast_to(np.eye(m.dim), (4, m.dim, m.dim)).copy()
     psi, P = model.gradient(F0 * 0.99, F0, m.initial_state(4))
     assert np.all(np.isfinite(psi)) and np.all(np.isfinite(P))
+    assert model.frame_agrees()  # the implicit solver takes F₀'s frame from the compiled SVD
 
 
 @pytest.mark.parametrize(

@@ -239,3 +239,37 @@ def test_closed_form_hessian_equals_double_backward(tmp_path, dim, activation):
     np.testing.assert_allclose(
         H, model.hessian(F, F0, h, autograd=True), rtol=0, atol=1e-12 * np.abs(H).max()
     )
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_compiled_frame_gives_the_module_frame_energies(files, dim):
+    """F₀'s frame comes from pnetsim's compiled SVD where that gives the module's energies; a
+    module with another frame convention keeps its own."""
+    model = load_energy(files[("sand", dim)], sand(dim))
+    assert model.frame_agrees()
+    F, F0, h = batch(dim, 64, np.random.default_rng(6))
+    psi, P = model.gradient(F, F0, h)
+    assert model._compiled_frame
+    own = load_energy(files[("sand", dim)], sand(dim))
+    own._compiled_frame = False
+    psi_own, P_own = own.gradient(F, F0, h)
+    np.testing.assert_allclose(psi, psi_own, rtol=1e-12, atol=1e-12 * np.abs(psi_own).max())
+    np.testing.assert_allclose(P, P_own, rtol=1e-10, atol=1e-10 * np.abs(P_own).max())
+
+    class Ascending:  # the same network, singular values in ascending order
+        def __init__(self, module):
+            self.module = module
+
+        def frame(self, F0):
+            U, l0, V = self.module.frame(F0)
+            return U.flip(-1), l0.flip(-1), V.flip(-1)
+
+        def energy_in_frame(self, *args):
+            return self.module.energy_in_frame(*args)
+
+    other = load_energy(files[("sand", dim)], sand(dim))
+    other.module = Ascending(other.module)
+    other._compiled_frame = other._f0 = None  # forget what loading evaluated
+    assert not other.frame_agrees()
+    other.gradient(F, F0, h)
+    assert other._compiled_frame is False
