@@ -1,6 +1,7 @@
 """ns/particle of ``ElasticModel.energy_hessian`` (PSD-projected and raw), 2D and 3D, serial,
 and of what a Newton iterate's energy evaluation costs: ``energy_density`` + ``first_piola``
-(two passes) against ``energy_and_stress`` (one), where the model has it.
+(two passes) against ``energy_and_stress`` (one), where the model has it; and of F₀'s frame for a
+PlasticityNet: pnetsim's compiled SVD against torch's batched ``torch.linalg.svd``.
 
 Run: ``.venv/bin/python bench/hessian_bench.py [N]`` (default N = 20000). Deformation gradients
 are ``R₁ exp(diag ε) R₂ᵀ`` with ε ~ N(0, 0.1²) per axis and a 5% volumetric squeeze, so a share
@@ -13,8 +14,10 @@ import sys
 import time
 
 import numpy as np
+import torch
 
 from pnetsim.constitutive import NeoHookean, NeoHookeanBorden, StVKHencky
+from pnetsim.constitutive.svd import svd
 
 
 def rotations(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
@@ -26,6 +29,7 @@ def rotations(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
 
 def main() -> None:
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 20_000
+    torch.set_num_threads(1)
     reps = 7
     rng = np.random.default_rng(0)
     E, nu, rho = 1.0e5, 0.3, 1.0
@@ -37,6 +41,14 @@ def main() -> None:
         )
         F = np.ascontiguousarray(F)
         out = np.empty((n, d * d, d * d))
+        Ft = torch.from_numpy(F)
+        for name, fn in (
+            ("compiled", lambda F=F: svd(F)),
+            ("torch.linalg", lambda Ft=Ft: torch.linalg.svd(Ft)),
+        ):
+            fn()
+            best = min(_cpu_seconds(fn) for _ in range(reps))
+            print(f"{d}D SVD, {name:12s} {best / n * 1e9:7.1f} ns")
         for m in (
             StVKHencky(E, nu, rho, d),
             NeoHookean(E, nu, rho, d),
@@ -52,9 +64,9 @@ def main() -> None:
                     best = min(best, time.process_time() - t0)
                 row.append(best / n * 1e9)
             lo = np.linalg.eigvalsh(m.energy_hessian(F[:2000], False))[:, 0]
-            evaluations = {"psi + P": lambda m=m: (m.energy_density(F), m.first_piola(F))}
+            evaluations = {"psi + P": lambda m=m, F=F: (m.energy_density(F), m.first_piola(F))}
             if hasattr(m, "energy_and_stress"):
-                evaluations["one pass"] = lambda m=m: m.energy_and_stress(F)
+                evaluations["one pass"] = lambda m=m, F=F: m.energy_and_stress(F)
             timed = []
             for name, fn in evaluations.items():
                 fn()

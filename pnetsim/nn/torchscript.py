@@ -6,7 +6,7 @@ particle ``(N,)``, saved with the metadata of ``pnetsim.nn.contract``. Plasticit
 export ``frame(F0)`` and ``energy_in_frame(F, U0, l0, V0, h)``: :class:`EnergyModel` then
 computes F₀'s SVD once per F₀ array (the implicit solver evaluates many F for one F₀), with
 pnetsim's compiled SVD where the module's energies in that frame are the ones in its own
-(``frame_agrees``; torch's batched SVD of small matrices is 50x slower).
+(``frame_agrees``; torch's batched SVD is 80x slower in 2D, 7x in 3D).
 
 ``EnergyModel`` returns NN and its derivatives only; the relaxed energy's linear correction and
 μ_s term (docs/method.md §4) are the integrator's. Inputs and outputs are float64 numpy; one
