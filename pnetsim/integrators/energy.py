@@ -129,7 +129,7 @@ class RelaxedEnergy:
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
         self.outside = 0
-        self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last network pass
+        self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last evaluation
 
     def begin(self, state: np.ndarray) -> None:
         """No-op: h comes with each expansion point."""
@@ -137,14 +137,15 @@ class RelaxedEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """Set the expansion point: h ← state of Z(F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the
         per-particle μ_s (``regularize = "plastic"``: only where Z(F₀) ≠ F₀)."""
-        self._evaluated = None  # the network's values belong to the old expansion point
+        if self.network is not None:  # its values belong to the old expansion point
+            self._evaluated = None
         self.F0 = F0.copy()
         Z, h = F0.copy(), state.copy()
         tau = np.empty_like(F0)
         self.model.return_map(Z, h, tau_out=tau)
         G = piola_from_kirchhoff(tau, F0)
         self.h = h
-        self.L = self._nn_stress(F0) - G
+        self.L = self._nn(F0)[1] - G
         if self.network is not None:  # particles whose F₀ or h the network was not trained on
             self.outside = round(self.network.out_of_range(F0, h) * F0.shape[0])
         if self.regularize == "all":
@@ -155,26 +156,23 @@ class RelaxedEnergy:
             self.mu = np.where(moved, self.mu_s, 0.0)
             self.yielding = int(moved.sum())
 
-    def _network(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(NN, ∂NN/∂F) at ``F``: one network pass gives both, and SNES asks for E and ∇E at
-        every iterate, so the last pass is reused while ``F`` and the expansion point stay."""
+    def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(NN, ∂NN/∂F) at ``F``: one network pass, or ψ and its stress in one compiled pass.
+        The last is kept while ``F`` stays (and, for a network, the expansion point): ``expand``
+        evaluates at F₀, where the next iterate sits, and SNES asks for E and ∇E there."""
         last = self._evaluated
         if last is None or not np.array_equal(last[0], F):
-            last = self._evaluated = (F.copy(), *self.network.gradient(F, self.F0, self.h))
+            if self.network is None:
+                values = self.model.energy_and_stress(F)
+            else:
+                values = self.network.gradient(F, self.F0, self.h)
+            last = self._evaluated = (F.copy(), *values)
         return last[1], last[2]
-
-    def _nn_stress(self, F: np.ndarray) -> np.ndarray:
-        if self.network is None:
-            return self.model.first_piola(F)
-        return self._network(F)[1]
 
     def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(Ψ(F; F₀, h), ∂Ψ/∂F) per particle."""
-        if self.network is None:
-            psi, P = self.model.energy_and_stress(F)
-        else:
-            nn, dnn = self._network(F)
-            psi, P = nn.copy(), dnn.copy()
+        nn, dnn = self._nn(F)
+        psi, P = nn.copy(), dnn.copy()
         _relax(F, self.F0, self.L, self.mu, psi, P)
         return psi, P
 

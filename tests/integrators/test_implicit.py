@@ -437,6 +437,32 @@ def test_relaxed_energy_is_exact_at_the_expansion_point(material):
     np.testing.assert_array_equal(energy.h, h)
 
 
+def test_one_elastic_pass_serves_the_expansion_point_and_the_iterate_at_it():
+    """NN = ψ: ``expand`` evaluates ψ and its stress at F₀, and the iterate that sits there
+    reuses them, across expansion points too (ψ does not depend on F₀)."""
+    from pnetsim.constitutive import parse_material
+
+    model = parse_material("m", SAND, 2)
+    calls = []
+    energy_and_stress = model.energy_and_stress
+    model.energy_and_stress = lambda F: calls.append(1) or energy_and_stress(F)
+    rng = np.random.default_rng(4)
+    F0 = np.eye(2) + 0.05 * rng.standard_normal((50, 2, 2))
+    energy = RelaxedEnergy(model, mu_s=model.mu)
+    energy.expand(F0, model.initial_state(50))
+    _, P0 = energy.evaluate(F0)
+    assert len(calls) == 1
+    np.testing.assert_allclose(P0, model.target_stress(F0, model.initial_state(50)), atol=1e-9)
+    F = F0 + 0.01 * rng.standard_normal(F0.shape)
+    psi, _ = energy.evaluate(F)
+    assert len(calls) == 2
+    energy.expand(F, model.initial_state(50))  # F₀ = the last iterate: nothing new to evaluate
+    psi1, P1 = energy.evaluate(F)
+    assert len(calls) == 2
+    np.testing.assert_allclose(P1, model.target_stress(F, model.initial_state(50)), atol=1e-9)
+    assert not np.array_equal(psi1, psi)  # the energy moved with its expansion point
+
+
 def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     """The network runs once per F and expansion point: ``expand`` evaluates it at F₀, where
     the first iterate after an expansion sits, and the cached values are the uncached ones."""
