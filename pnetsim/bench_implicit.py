@@ -9,12 +9,12 @@ scene's particles once and times, on the same particles and machine:
 
 It prints K = (wall time of one implicit step) / (one explicit step), the ratio of wall time
 per simulated second (explicit at its limit / implicit; > 1 means implicit is faster), the mean
-F₀ iterations per step, Newton iterations per solve, KSP iterations per Newton iteration,
-objective evaluations (line search) per Newton iteration, the median F₀ contraction factor,
-the cutbacks (steps that failed and were retried), the growth of peak memory per particle
-once the implicit solver exists (matrix, blocks, work arrays: kB/p), and the wall-time
-split by stage; ``mat``: how often the matrix and its pattern were rebuilt in the timed
-steps (each time the active set changed; 0 matrix-free, where nothing is assembled);
+F₀ iterations per step and the most in one step (``fpmax``), Newton iterations per solve, KSP
+iterations per Newton iteration, objective evaluations (line search) per Newton iteration, the
+median F₀ contraction factor, the cutbacks (steps that failed and were retried), the growth of
+peak memory per particle once the implicit solver exists (matrix, blocks, work arrays: kB/p),
+and the wall-time split by stage; ``mat``: how often the matrix and its pattern were rebuilt in
+the timed steps (each time the active set changed; 0 matrix-free, where nothing is assembled);
 ``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton matrix (``op``: ``mf``
 applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG; ``-pnetsim_matrix_free``).
 Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
@@ -181,6 +181,7 @@ def _worker(
         implicit.step(dt_implicit)  # warm-up: compilation, first GAMG set-up
         implicit.stats.update(dict.fromkeys(implicit.stats, 0))
         implicit.contraction.clear()
+        implicit.fixed_point_counts.clear()
         evals0 = dict(implicit.potential.evaluations)
         rebuilds0 = implicit.system.rebuilds
         t_implicit = timed(implicit, dt_implicit, n_implicit, 0)
@@ -214,6 +215,7 @@ def _worker(
                     "K": t_implicit / t_explicit,
                     "speed_ratio": (t_explicit / dt_explicit) / (t_implicit / dt_implicit),
                     "fixed_point": s["fixed_point"] / n_implicit,
+                    "fixed_point_max": max(implicit.fixed_point_counts, default=0),
                     "newton_per_solve": s["newton"] / max(s["fixed_point"], 1),
                     "ksp_per_newton": s["ksp"] / newton,
                     "objective_per_newton": evals["objective"] / newton,
@@ -288,8 +290,8 @@ def run_implicit_benchmark(
         f"options: {' '.join(petsc_args) or '(defaults)'}"
     )
     head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
-            f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'nt/fp':>6}"
-            f"{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>9}"
+            f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'fpmax':>6}"
+            f"{'nt/fp':>6}{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>9}"
             f"{'op':>4}")  # fmt: skip
     print(head)
     for r in records:
@@ -299,6 +301,7 @@ def run_implicit_benchmark(
             f"{r['dt_implicit']:>8.0e}"
             f"{r['dt_explicit']:>10.2e}{1e3 * r['t_implicit']:>9.1f}{1e3 * r['t_explicit']:>9.2f}"
             f"{r['K']:>7.1f}{r['speed_ratio']:>7.2f}{r['fixed_point']:>6.1f}"
+            f"{r['fixed_point_max']:>6}"
             f"{r['newton_per_solve']:>6.1f}{r['ksp_per_newton']:>7.1f}"
             f"{r['objective_per_newton']:>7.1f}{contraction:>6}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"

@@ -217,6 +217,10 @@ class ImplicitIntegrator(ParticleGridStages):
         }
         self._reported = dict(self.stats)
         self.contraction: list[float] = []
+        #: F₀ iterations of each solved step (a mean hides the impacts: snow2d's flight takes
+        #: one per step, its impact 9–39).
+        self.fixed_point_counts: list[int] = []
+        self._reported_counts = 0
 
     def implicit_cfl(self) -> float:
         """c Δt / Δx at the scene's Δt for the stiffest material (c: its P-wave speed)."""
@@ -428,7 +432,7 @@ class ImplicitIntegrator(ParticleGridStages):
         direction Y (x_new = x_old − λ Y), which SNES keeps unscaled. Collective."""
         return self._change(self.snes.getSolutionUpdate().getArray(readonly=True), 0.0)
 
-    def _print_iteration(self, x, start, change: float, moved_walls: bool) -> None:
+    def _print_iteration(self, iteration: int, x, start, change: float, moved_walls: bool) -> None:
         """``-pnetsim_fixed_point_monitor``: the iteration's change and how many DOFs exceed
         the tolerance. Collective."""
         above = self.grid.comm.allreduce(
@@ -437,7 +441,7 @@ class ImplicitIntegrator(ParticleGridStages):
         total = self.system.n_nodes * self.grid.dim  # the global DOF count, already known
         if self.grid.comm.rank == 0:
             print(
-                f"  F0 iteration {self.stats['fixed_point']}: "
+                f"  step {self.step_index + 1}, F0 iteration {iteration}: "
                 f"max {'phi ' if self._weight is not None else ''}|dv| = "
                 f"{change:.3e} m/s (tolerance {self._vtol:.3e}; {above} of {total} DOFs above)"
                 f"{', walls changed' if moved_walls else ''}",
@@ -492,7 +496,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self._anderson.reset()
         x = self._X.getArray()
         last_change = previous_change = None
-        for _ in range(cap):
+        for iteration in range(1, cap + 1):
             start = x.copy()
             self._minimize()
             moved_walls = self._update_active_set()
@@ -509,7 +513,7 @@ class ImplicitIntegrator(ParticleGridStages):
                 self.contraction.append(change / last_change)
             previous_change, last_change = last_change, change
             if self._monitor:
-                self._print_iteration(x, start, change, moved_walls)
+                self._print_iteration(iteration, x, start, change, moved_walls)
             if change <= self._vtol and not moved_walls:
                 break
             if moved_walls or (previous_change and change > 2.0 * previous_change):
@@ -526,6 +530,7 @@ class ImplicitIntegrator(ParticleGridStages):
                 if self.relaxed
                 else f"the separating-wall active set did not settle in {cap} solves"
             )
+        self.fixed_point_counts.append(iteration)
         if self.settings.initial_guess == "previous":
             self._record_acceleration(x, v_star, dt)
         self.system.to_grid(self._X, self._mom, self._v_light)
@@ -586,7 +591,8 @@ class ImplicitIntegrator(ParticleGridStages):
 
     # ------------------------------------------------------------------------------ protocol
     def progress_info(self) -> str:
-        """Mean F₀ iterations, Newton iterations and KSP iterations per step since last call,
+        """Mean F₀ iterations (and the most in one step), Newton iterations and KSP iterations
+        per step since last call,
         and (network energies) the fraction of particles outside the training ranges at the
         last expansion point. Collective."""
         outside = sum(e.outside for e in self.energies if e.relaxed and e.network is not None)
@@ -596,9 +602,11 @@ class ImplicitIntegrator(ParticleGridStages):
         )
         new = {k: self.stats[k] - self._reported[k] for k in self.stats}
         self._reported = dict(self.stats)
+        most = max(self.fixed_point_counts[self._reported_counts :], default=0)
+        self._reported_counts = len(self.fixed_point_counts)
         steps = max(new["steps"], 1)
         text = (
-            f"per step: fixed-point {new['fixed_point'] / steps:.1f}, "
+            f"per step: fixed-point {new['fixed_point'] / steps:.1f} (max {most}), "
             f"newton {new['newton'] / steps:.1f}, ksp {new['ksp'] / steps:.0f}"
         )
         if new["cutbacks"]:

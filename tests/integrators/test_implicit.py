@@ -631,8 +631,9 @@ def test_the_volume_criterion_weighs_each_node_change_by_the_share_of_its_cell_f
 
 
 def test_the_fixed_point_monitor_prints_each_iteration_and_the_dofs_above_tolerance(capsys):
-    """-pnetsim_fixed_point_monitor: one line per F₀ iteration with the weighted change, the
-    tolerance and how many DOFs exceed it; the last line of a step is below the tolerance."""
+    """-pnetsim_fixed_point_monitor: one line per F₀ iteration, numbered within its step, with
+    the weighted change, the tolerance and how many DOFs exceed it; the last line of a step is
+    below the tolerance. Each step's count is kept for the progress line's maximum."""
     import re
 
     from petsc4py import PETSc
@@ -652,6 +653,13 @@ def test_the_fixed_point_monitor_prints_each_iteration_and_the_dofs_above_tolera
     change, tol, above, total = (float(g) for g in parsed[-1].groups())
     assert change <= tol and above == 0 and total == imp.system.n_nodes * 2
     assert float(parsed[0].group(3)) > 0  # the first iteration moves the column
+    numbers = [int(re.search(r"step 1, F0 iteration (\d+):", ln).group(1)) for ln in lines]
+    assert numbers == list(range(1, len(lines) + 1))
+    # the step's count is kept, and the progress line names the most in one step
+    imp.step(scene.integrator.dt)
+    assert imp.fixed_point_counts[0] == len(lines) and len(imp.fixed_point_counts) == 2
+    info = imp.progress_info()
+    assert f"(max {max(imp.fixed_point_counts)})" in info, info
     imp.destroy()
 
 
