@@ -44,7 +44,10 @@ E = 1e10: ``truth_dt=None`` makes the explicit run at its CFL limit the referenc
                            large_dt=1e-2, fine_dt=1e-3, truth_dt=None, end=0.1,
                            fine_end=0.01, interval=0.01, fine_interval=0.001),
 
-``--reuse`` keeps runs whose recorded specification is unchanged (re-measure, re-plot).
+``--reuse`` keeps runs whose recorded specification is unchanged (re-measure, re-plot). A
+ratio of two runs' timings is marked ``†`` where they come from different invocations: a kept
+run was timed on another day, under another load, perhaps with other code ("code:" lists each
+run's commit). Move the runs away to time them side by side.
 """
 
 from __future__ import annotations
@@ -273,7 +276,14 @@ def code_version() -> str:
     return commit + (f" + uncommitted {', '.join(changed)}" if changed else "")
 
 
-def run_case(spec: dict, out_dir: Path, base: dict, base_dir: Path) -> dict:
+#: This deck invocation: every run it makes records it, so that a ratio of two runs' timings
+#: can say whether they were made side by side or one was kept by ``--reuse``.
+INVOCATION = f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+
+
+def run_case(
+    spec: dict, out_dir: Path, base: dict, base_dir: Path, invocation: str = INVOCATION
+) -> dict:
     """Run one case in this process (collective on ``COMM_WORLD``); returns its record."""
     from mpi4py import MPI
     from petsc4py import PETSc
@@ -322,6 +332,7 @@ def run_case(spec: dict, out_dir: Path, base: dict, base_dir: Path) -> dict:
         "contraction": contraction,
         "failure": failure,
         "code": code,
+        "invocation": invocation,
     }
     try:
         sim.close()
@@ -337,7 +348,7 @@ def _worker(spec_path: Path) -> None:
     job = json.loads(spec_path.read_text())
     scene_path = ROOT / job["scene_file"]
     base = tomllib.loads(scene_path.read_text())
-    record = run_case(job["spec"], Path(job["out"]), base, scene_path.parent)
+    record = run_case(job["spec"], Path(job["out"]), base, scene_path.parent, job["invocation"])
     if MPI.COMM_WORLD.rank == 0:
         Path(job["result"]).write_text(json.dumps(record))
 
@@ -359,7 +370,8 @@ def _launch(job: dict, ranks: int, log_path: Path) -> None:
 
 _FRAME_LINE = re.compile(
     r"frame\s+\d+\s+t = (?P<t>\S+) s\s+step (?P<step>\d+).*?per step: fixed-point "
-    r"(?P<fp>[\d.]+), newton (?P<nt>[\d.]+), ksp (?P<ksp>\d+)(?:, cutbacks (?P<cut>\d+))?"
+    r"(?P<fp>[\d.]+)(?: \(max \d+\))?, newton (?P<nt>[\d.]+), ksp (?P<ksp>\d+)"
+    r"(?:, cutbacks (?P<cut>\d+))?"
 )
 
 
@@ -405,6 +417,7 @@ def recover_crashed(spec: dict, run_dir: Path, log_path: Path) -> dict | None:
         "contraction": [],
         "failure": f"process died after its last frame (t = {t_last:.4g} s): {error}",
         "code": "not recorded",
+        "invocation": INVOCATION,
     }
 
 
@@ -439,6 +452,8 @@ def measure(records: dict[str, dict], out: Path, frame: float) -> list[dict]:
             "s_per_frame": rate(r) * frame,
             "vs_explicit": rate(large_truth) / rate(r) if fine_truth else math.nan,
             "vs_explicit_cfl": rate(cfl) / rate(r) if cfl else math.nan,
+            "vs_explicit_side_by_side": _side_by_side(large_truth, r),
+            "vs_explicit_cfl_side_by_side": cfl is not None and _side_by_side(cfl, r),
             "failure": r["failure"],
         }
         steps = max(s.get("steps", 0), 1)
@@ -462,6 +477,16 @@ def measure(records: dict[str, dict], out: Path, frame: float) -> list[dict]:
     return rows
 
 
+def _side_by_side(a: dict, b: dict) -> bool:
+    """Whether two runs were made by the same invocation (a record from before invocations
+    were recorded is from another)."""
+    return a.get("invocation") is not None and a.get("invocation") == b.get("invocation")
+
+
+#: Marks a ratio to a run that ``--reuse`` kept from another invocation.
+KEPT = "†"
+
+
 def _f(v: float, fmt: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
@@ -480,8 +505,8 @@ def table(rows: list[dict]) -> str:
             f"{r['t_end']:.4g}",
             _f(r["wall_s"], ".1f"),
             _f(r["s_per_frame"], ".3g"),
-            _f(r["vs_explicit"], ".3g"),
-            _f(r["vs_explicit_cfl"], ".3g"),
+            _ratio(r, "vs_explicit"),
+            _ratio(r, "vs_explicit_cfl"),
             _f(r["iou_mean"], ".3f"),
             _f(r["iou_min"], ".3f"),
             _f(r["iou_final"], ".3f"),
@@ -492,7 +517,17 @@ def table(rows: list[dict]) -> str:
             str(r["cutbacks"]) if r["kind"] not in ("truth", "explicit_cfl") else "-",
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    if any(KEPT in line for line in lines[2:]):
+        lines.append(
+            f"\n{KEPT} against a run that --reuse kept from another invocation: not timed side "
+            "by side (the machine, its load and the code may differ)"
+        )
     return "\n".join(lines)
+
+
+def _ratio(row: dict, key: str) -> str:
+    cell = _f(row[key], ".3g")
+    return cell + KEPT if cell != "-" and not row[f"{key}_side_by_side"] else cell
 
 
 # ----------------------------------------------------------------------------- figures
@@ -639,7 +674,7 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
             if crashed is not None:
                 return spec["run"], crashed
         job = {"spec": spec, "out": str(out / spec["run"]), "result": str(result),
-               "scene_file": entry.scene}  # fmt: skip
+               "scene_file": entry.scene, "invocation": INVOCATION}  # fmt: skip
         t0 = time.perf_counter()
         try:
             _launch(job, args.ranks, log_path)
@@ -732,7 +767,11 @@ def _args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--jobs", type=int, default=1, help="runs at a time")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "experiments")
     ap.add_argument("--figures", type=Path, help="also write the PNGs here")
-    ap.add_argument("--reuse", action="store_true", help="keep runs whose spec is unchanged")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep runs whose spec is unchanged (ratios to kept runs are marked †)",
+    )
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     args.energies = tuple(e for e in args.energies.split(",") if e)

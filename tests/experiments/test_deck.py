@@ -86,13 +86,16 @@ def test_plan_3d_has_no_short_window(deck):
         assert all((ROOT / m).exists() for m in entry.models.values())
 
 
-def test_runs_and_bookkeeping(deck, tmp_path):
+def test_runs_and_bookkeeping(deck, tmp_path, capfd):
     """Every run of a tiny deck, then the rows: IoU against the window's truth, ratios."""
     base = _tiny_sand()
     entry = deck.Entry("runs/sand2d.toml", {"sand": "models/sand2d.pt"}, end=2e-3,
                        interval=1e-3, fine_end=6e-5, fine_interval=3e-5)  # fmt: skip
     runs = deck.plan("tiny", entry, ("trained", "elastic"), stable_dt=4e-4)
     records = {s["run"]: deck.run_case(s, tmp_path / s["run"], base, ROOT / "runs") for s in runs}
+    # the progress lines a crashed run is recovered from parse (recover_crashed)
+    stepped = [m for m in deck._FRAME_LINE.finditer(capfd.readouterr().out) if int(m["step"])]
+    assert stepped and all(float(m["fp"]) >= 1.0 for m in stepped)
     assert records["implicit_trained_1e-03"]["steps"] == 2
     assert records["explicit_1e-05_fine"]["steps"] == 6
     rows = deck.measure(records, tmp_path, frame=0.02)
@@ -113,6 +116,19 @@ def test_runs_and_bookkeeping(deck, tmp_path):
     assert math.isnan(by["explicit_cfl"]["fixed_point_per_step"])
     text = deck.table(rows)
     assert text.count("\n") == len(rows) + 1 and "implicit_trained_1e-03" in text
+    assert deck.KEPT not in text  # one invocation: every ratio side by side
+    # a reference that --reuse kept from another invocation (or from before they were
+    # recorded) marks the ratios to it
+    kept = copy.deepcopy(records)
+    kept["explicit_cfl"]["invocation"] = "another"
+    del kept["explicit_1e-05"]["invocation"]
+    by_kept = {r["run"]: r for r in deck.measure(kept, tmp_path, frame=0.02)}
+    r_kept = by_kept["implicit_elastic_1e-03"]
+    assert not r_kept["vs_explicit_cfl_side_by_side"] and not r_kept["vs_explicit_side_by_side"]
+    assert by_kept["explicit_cfl"]["vs_explicit_cfl_side_by_side"]  # against itself
+    kept_text = deck.table(list(by_kept.values()))
+    assert f"{deck._f(r_kept['vs_explicit_cfl'], '.3g')}{deck.KEPT}" in kept_text
+    assert "not timed side by side" in kept_text
     deck.plot_iou("tiny", rows, tmp_path / "iou.png")
     large = [(n, tmp_path / n) for n in by if by[n]["window"] == "large"]
     deck.plot_frames("tiny", large, [1e-3, 2e-3], tmp_path / "frames.png", "large", 5e-4)
