@@ -217,10 +217,9 @@ class ImplicitIntegrator(ParticleGridStages):
         }
         self._reported = dict(self.stats)
         self.contraction: list[float] = []
-        #: F₀ iterations of each solved step (a mean hides the impacts: snow2d's flight takes
-        #: one per step, its impact 9–39).
+        #: F₀ iterations of each step solved since the last ``progress_info`` (a mean hides the
+        #: impacts: snow2d's flight takes one per step, its impact 9–39).
         self.fixed_point_counts: list[int] = []
-        self._reported_counts = 0
 
     def implicit_cfl(self) -> float:
         """c Δt / Δx at the scene's Δt for the stiffest material (c: its P-wave speed)."""
@@ -602,8 +601,8 @@ class ImplicitIntegrator(ParticleGridStages):
         )
         new = {k: self.stats[k] - self._reported[k] for k in self.stats}
         self._reported = dict(self.stats)
-        most = max(self.fixed_point_counts[self._reported_counts :], default=0)
-        self._reported_counts = len(self.fixed_point_counts)
+        most = max(self.fixed_point_counts, default=0)
+        self.fixed_point_counts.clear()
         steps = max(new["steps"], 1)
         text = (
             f"per step: fixed-point {new['fixed_point'] / steps:.1f} (max {most}), "

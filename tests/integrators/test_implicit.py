@@ -658,8 +658,9 @@ def test_the_fixed_point_monitor_prints_each_iteration_and_the_dofs_above_tolera
     # the step's count is kept, and the progress line names the most in one step
     imp.step(scene.integrator.dt)
     assert imp.fixed_point_counts[0] == len(lines) and len(imp.fixed_point_counts) == 2
+    most = max(imp.fixed_point_counts)
     info = imp.progress_info()
-    assert f"(max {max(imp.fixed_point_counts)})" in info, info
+    assert f"(max {most})" in info and imp.fixed_point_counts == [], info
     imp.destroy()
 
 
