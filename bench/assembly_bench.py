@@ -9,7 +9,8 @@ pattern built even where the step was matrix-free), it times
 moving body pays every step); PETSc's COO preallocation of the same entries in the row order
 pnetsim uses and in pair-major order (each node pair's d×d block together, the order before
 this stop); the gather of F(v) and the scatter of stresses (µs per particle); one Hessian
-accumulation into the COO values.
+accumulation into the COO values; where the case's Newton matrix is matrix-free, the operator's
+set-up per Newton matrix and one product H x.
 """
 
 from __future__ import annotations
@@ -126,6 +127,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  gather F(v)                          {gather * 1e6 / n:8.3f} µs per particle")
     print(f"  scatter stresses                     {scatter * 1e6 / n:8.3f} µs per particle")
     print(f"  Hessian accumulation                 {accumulate * 1e6 / n:8.3f} µs per particle")
+    op = integ._operator
+    if op is not None:  # a matrix-free case: its Newton matrix as the operator CG applies
+        pot = integ.potential
+        H = np.empty((len(p), d * d, d * d))
+        for i, sl in pot.groups:
+            H[sl] = pot.energies[i].hessian(pot.F[sl])
+        fixed = pot.fixed
+        prepare = _median_seconds(
+            lambda: op.set_particles(H, p.F, p.vol0, dt, p.x, fixed), args.repeat
+        )
+        X, Y = sys_.create_vec(), sys_.create_vec()
+        X.setRandom()
+        product = _median_seconds(lambda: op.mult(op.mat, X, Y), args.repeat)
+        print(f"  operator set-up, per Newton matrix   {prepare * 1e6 / n:8.3f} µs per particle")
+        print(f"  operator product H x                 {product * 1e6 / n:8.3f} µs per particle")
     integ.destroy()
     return 0
 
