@@ -10,6 +10,9 @@ dominates (implicit CFL number c Δt / Δx of a few), preconditioned by the diag
 
     diag(H)_{iγ} = m_i + Δt² Σ_q V⁰_q Σ_{βε} A^q_{γβ, γε} b_{iqβ} b_{iqε},   b_iq = (F^n_q)ᵀ ∇w_iq.
 
+In 2D each particle's stencil (its slots and b_iq) is tabulated once per Newton matrix
+(``particle_data``); in 3D it is recomputed in every product, which measured faster there.
+
 Constrained components are identity rows and columns, as in the assembled matrix
 (``hessian.constrain_values``). ``HessianOperator`` is the context of a petsc4py Python matrix
 (``mult``, ``getDiagonal``: PCJACOBI works on it); collective: ``mult``, ``getDiagonal``.
@@ -26,46 +29,52 @@ from pnetsim.grid import Grid
 
 
 @nb.njit(cache=True)
-def _apply_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
+def _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C):
+    """slots[q, k], b[q, k] = (F^n_q)ᵀ ∇w_kq for the 9 nodes k of particle q (row-major),
+    and C_q = Δt² V⁰_q A_q."""
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    dF, dP = np.empty(4), np.empty(4)
     for q in range(x.shape[0]):
         flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
-        g00 = g01 = g10 = g11 = 0.0
         for j in range(3):
-            row = flat0 + j * sy
             for i in range(3):
-                n = node_slot[row + i]
-                if n < 0:  # no unknown: the direction is zero there
-                    continue
+                k = 3 * j + i
+                slots[q, k] = node_slot[flat0 + j * sy + i]
                 gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                u0, u1 = u[n, 0], u[n, 1]
-                g00 += u0 * gx
-                g01 += u0 * gy
-                g10 += u1 * gx
-                g11 += u1 * gy
-        for b in range(2):
-            f0, f1 = Fn[q, 0, b], Fn[q, 1, b]
-            dF[b] = dt * (g00 * f0 + g01 * f1)
-            dF[2 + b] = dt * (g10 * f0 + g11 * f1)
-        for k in range(4):
-            dP[k] = Hq[q, k, 0] * dF[0] + Hq[q, k, 1] * dF[1] + Hq[q, k, 2] * dF[2]
-            dP[k] += Hq[q, k, 3] * dF[3]
-        s = dt * vol0[q]
-        a00 = s * (dP[0] * Fn[q, 0, 0] + dP[1] * Fn[q, 0, 1])
-        a01 = s * (dP[0] * Fn[q, 1, 0] + dP[1] * Fn[q, 1, 1])
-        a10 = s * (dP[2] * Fn[q, 0, 0] + dP[3] * Fn[q, 0, 1])
-        a11 = s * (dP[2] * Fn[q, 1, 0] + dP[3] * Fn[q, 1, 1])
-        for j in range(3):
-            row = flat0 + j * sy
-            for i in range(3):
-                n = node_slot[row + i]
-                if n < 0:
-                    continue
-                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                f[n, 0] += a00 * gx + a01 * gy
-                f[n, 1] += a10 * gx + a11 * gy
+                b[q, k, 0] = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
+                b[q, k, 1] = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
+        s = dt * dt * vol0[q]
+        for r in range(4):
+            for c in range(4):
+                C[q, r, c] = s * Hq[q, r, c]
+
+
+@nb.njit(cache=True)
+def _apply_2d(slots, b, C, u, f):
+    dF, dP = np.empty(4), np.empty(4)
+    for q in range(slots.shape[0]):
+        g00 = g01 = g10 = g11 = 0.0  # ΔF / Δt = Σ_k u_k ⊗ b_k
+        for k in range(9):
+            n = slots[q, k]
+            if n < 0:  # no unknown: the direction is zero there
+                continue
+            b0, b1 = b[q, k, 0], b[q, k, 1]
+            u0, u1 = u[n, 0], u[n, 1]
+            g00 += u0 * b0
+            g01 += u0 * b1
+            g10 += u1 * b0
+            g11 += u1 * b1
+        dF[0], dF[1], dF[2], dF[3] = g00, g01, g10, g11
+        for r in range(4):
+            dP[r] = C[q, r, 0] * dF[0] + C[q, r, 1] * dF[1] + C[q, r, 2] * dF[2]
+            dP[r] += C[q, r, 3] * dF[3]
+        for k in range(9):
+            n = slots[q, k]
+            if n < 0:
+                continue
+            b0, b1 = b[q, k, 0], b[q, k, 1]
+            f[n, 0] += dP[0] * b0 + dP[1] * b1
+            f[n, 1] += dP[2] * b0 + dP[3] * b1
 
 
 @nb.njit(cache=True)
@@ -124,26 +133,18 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
 
 
 @nb.njit(cache=True)
-def _diagonal_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
-    sy = strides[1]
-    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    for q in range(x.shape[0]):
-        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
-        s = dt * dt * vol0[q]
-        for j in range(3):
-            row = flat0 + j * sy
-            for i in range(3):
-                n = node_slot[row + i]
-                if n < 0:
-                    continue
-                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                b0 = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
-                b1 = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
-                for g in range(2):
-                    r = 2 * g
-                    acc = Hq[q, r, r] * b0 * b0 + Hq[q, r + 1, r + 1] * b1 * b1
-                    acc += (Hq[q, r, r + 1] + Hq[q, r + 1, r]) * b0 * b1
-                    diag[n, g] += s * acc
+def _diagonal_2d(slots, b, C, diag):
+    for q in range(slots.shape[0]):
+        for k in range(9):
+            n = slots[q, k]
+            if n < 0:
+                continue
+            b0, b1 = b[q, k, 0], b[q, k, 1]
+            for g in range(2):
+                r = 2 * g
+                acc = C[q, r, r] * b0 * b0 + C[q, r + 1, r + 1] * b1 * b1
+                acc += (C[q, r, r + 1] + C[q, r + 1, r]) * b0 * b1
+                diag[n, g] += acc
 
 
 @nb.njit(cache=True)
@@ -174,18 +175,31 @@ def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
                         diag[n, g] += s * acc
 
 
-def apply_hessian(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f) -> None:
+def particle_data(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot) -> tuple:
+    """What the products read per particle, prepared once per Newton matrix. 2D: each
+    particle's 9 slots, b_iq = (F^n_q)ᵀ ∇w_iq and C_q = Δt² V⁰_q A_q (``_stencil_2d``), so a
+    product reads them instead of recomputing the weights (``bench/assembly_bench.py``). 3D:
+    the inputs as they are: there the 27-node stencil's 0.8 kB per particle made products
+    slower than recomputing it."""
+    if x.shape[1] == 2:
+        n = x.shape[0]
+        slots, b, C = np.empty((n, 9), np.int32), np.empty((n, 9, 2)), np.empty_like(Hq)
+        _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C)
+        return slots, b, C
+    return Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot
+
+
+def apply_hessian(data: tuple, u, f) -> None:
     """f[i] += Δt² Σ_q V⁰_q Σ_j B_iqᵀ A_q B_jq u_j (ADD): the particle part of H u, on the
-    slots (``ActiveSystem.node_slot`` of each node of the ghosted block; −1: no unknown)."""
-    kernel = _apply_2d if x.shape[1] == 2 else _apply_3d
-    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f)
+    slots (``ActiveSystem.node_slot`` of each node of the ghosted block; −1: no unknown);
+    ``data`` from ``particle_data``."""
+    (_apply_2d if len(data) == 3 else _apply_3d)(*data, u, f)
 
 
-def hessian_diagonal(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag) -> None:
+def hessian_diagonal(data: tuple, diag) -> None:
     """diag[i, γ] += Δt² Σ_q V⁰_q b_iqᵀ A^q_{γ·,γ·} b_iq (ADD): diag H's particle part, on
     the slots."""
-    kernel = _diagonal_2d if x.shape[1] == 2 else _diagonal_3d
-    kernel(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag)
+    (_diagonal_2d if len(data) == 3 else _diagonal_3d)(*data, diag)
 
 
 class HessianOperator:
@@ -201,7 +215,7 @@ class HessianOperator:
         self.grid, self.system = grid, system
         self.mat: PETSc.Mat | None = None
         self._work: tuple | None = None
-        self._args: tuple | None = None
+        self._data: tuple | None = None
         self._fixed: np.ndarray | None = None
 
     def resize(self) -> PETSc.Mat:
@@ -235,24 +249,25 @@ class HessianOperator:
     ) -> None:
         """A_q per particle (``Hq``, (N, d², d²)), F^n, V⁰, Δt, positions, and the
         constrained DOFs (bool, active layout) of the operator from now on."""
-        self._args = (Hq, Fn, vol0, dt, x)
+        sys, grid = self.system, self.grid
+        self._data = particle_data(
+            Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, sys.node_slot
+        )
         self._fixed = fixed
 
     def _particle_part(self, kernel, u: np.ndarray | None, out: PETSc.Vec) -> None:
         """out ← ``kernel``'s sum over the particles (of the direction ``u``, if any), added
         over the slots of every rank. Collective."""
-        sys, d = self.system, self.grid.dim
+        d = self.grid.dim
         active, u_slots, f_slots, scatter = self._work
-        Hq, Fn, vol0, dt, x = self._args
         f_slots.zeroEntries()
         f = f_slots.getArray().reshape(-1, d)
-        common = (Hq, Fn, vol0, dt, x, self.grid.inv_dx, sys.origin, sys.strides, sys.node_slot)
         if u is None:
-            kernel(*common, f)
+            kernel(self._data, f)
         else:
             active.getArray()[:] = u
             scatter.scatter(active, u_slots, PETSc.InsertMode.INSERT, PETSc.ScatterMode.FORWARD)
-            kernel(*common, u_slots.getArray(readonly=True).reshape(-1, d), f)
+            kernel(self._data, u_slots.getArray(readonly=True).reshape(-1, d), f)
         out.zeroEntries()
         scatter.scatter(f_slots, out, PETSc.InsertMode.ADD, PETSc.ScatterMode.REVERSE)
 
