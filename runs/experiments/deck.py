@@ -479,7 +479,9 @@ def measure(records: dict[str, dict], out: Path, frame: float) -> list[dict]:
 
 def _side_by_side(a: dict, b: dict) -> bool:
     """Whether two runs were made by the same invocation (a record from before invocations
-    were recorded is from another)."""
+    were recorded is from another, except against itself)."""
+    if a is b:
+        return True
     return a.get("invocation") is not None and a.get("invocation") == b.get("invocation")
 
 

@@ -126,6 +126,7 @@ def test_runs_and_bookkeeping(deck, tmp_path, capfd):
     r_kept = by_kept["implicit_elastic_1e-03"]
     assert not r_kept["vs_explicit_cfl_side_by_side"] and not r_kept["vs_explicit_side_by_side"]
     assert by_kept["explicit_cfl"]["vs_explicit_cfl_side_by_side"]  # against itself
+    assert by_kept["explicit_1e-05"]["vs_explicit_side_by_side"]  # itself, though unrecorded
     kept_text = deck.table(list(by_kept.values()))
     assert f"{deck._f(r_kept['vs_explicit_cfl'], '.3g')}{deck.KEPT}" in kept_text
     assert "not timed side by side" in kept_text
