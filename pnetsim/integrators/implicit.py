@@ -91,6 +91,14 @@ MATRIX_FREE_OPTION = "pnetsim_matrix_free"
 MATRIX_FREE_CFL = {2: 4.5, 3: 13.5}
 #: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
 MATRIX_FREE_PCS = ("jacobi", "none")
+#: The norm Jacobi-CG on the operator stops on (``-ksp_norm_type`` wins; another
+#: ``-ksp_type`` keeps its own default): CG's natural norm
+#: sqrt(rᵀ D⁻¹ r) reaches ``KSP_RTOL`` in fewer iterations than the preconditioned one with the
+#: same F₀ and Newton counts (measured, bench/README.md: CG iterations per Newton step sand2d
+#: 10.1 → 7.4, sand3d 2.6 → 2.3, metal3d 58.9 → 19.1). Assembled systems keep GAMG's
+#: preconditioned norm: metal2d_stiff's F₀ loop took 12.0 iterations per step on the natural
+#: one against 7.2.
+MATRIX_FREE_NORM = PETSc.KSP.NormType.NATURAL
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -244,6 +252,10 @@ class ImplicitIntegrator(ParticleGridStages):
             _default_options("", GAMG_DEFAULTS)
         self.potential.lag_per_step = opts.getBool(LAG_OPTION, self.relaxed)
         snes.setFromOptions()
+        if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
+            # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
+            if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
+                ksp.setNormType(MATRIX_FREE_NORM)
         if self.matrix_free and ksp.getPC().getType() not in MATRIX_FREE_PCS:
             raise SceneError(
                 "-pc_type",

@@ -319,6 +319,28 @@ def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_optio
         imp.destroy()
 
 
+def test_matrix_free_cg_stops_on_its_natural_norm_unless_told_otherwise():
+    """Jacobi-CG on the operator: the natural norm; GAMG keeps the preconditioned one; the
+    command line's norm wins, and another -ksp_type keeps its own default (and runs)."""
+    from petsc4py import PETSc
+
+    N = PETSc.KSP.NormType
+    scene, soft = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    assert soft.snes.getKSP().getNormType() == N.NATURAL
+    with petsc_options(**ASSEMBLED):
+        _, assembled = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    assert assembled.snes.getKSP().getNormType() == N.PRECONDITIONED
+    with petsc_options(ksp_norm_type="unpreconditioned"):
+        _, told = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    assert told.snes.getKSP().getNormType() == N.UNPRECONDITIONED
+    with petsc_options(ksp_type="gmres"):
+        _, gmres = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        gmres.step(scene.integrator.dt)
+    assert gmres.snes.getKSP().getNormType() != N.NATURAL and gmres.stats["ksp"] > 0
+    for imp in (soft, assembled, told, gmres):
+        imp.destroy()
+
+
 def test_a_preconditioner_that_needs_the_matrix_is_refused_matrix_free():
     with petsc_options(pnetsim_matrix_free="true", pc_type="gamg"):
         refused = r"-pc_type.*gamg needs the assembled matrix.*-pnetsim_matrix_free false"
