@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-from pnetsim.constitutive.model import ConstitutiveModel, lame_parameters, piola_row
+from pnetsim.constitutive.model import ConstitutiveModel, lame_parameters, piola_2d, piola_row
 from pnetsim.constitutive.svd import svd, svd2, svd3_row
 
 #: Floor on principal stretches inside log strains (Hencky models and their plasticity).
@@ -50,17 +50,24 @@ def check_state(state: np.ndarray, n: int) -> np.ndarray:
 # --------------------------------------------------------------------------- StVK-Hencky kernels
 
 
-@njit(cache=True)
-def tau_hencky2(tau, q, u00, u01, u10, u11, l0, l1, mu, lam):
-    """tau[q] ← U diag(2μl + λ tr l) Uᵀ (StVK-Hencky from log-stretches l)."""
+@njit(cache=True, inline="always")
+def hencky_tau_2d(u00, u01, u10, u11, l0, l1, mu, lam):
+    """(τ₀₀, τ₀₁, τ₁₁) of τ = U diag(2μl + λ tr l) Uᵀ (StVK-Hencky from log-stretches l)."""
     ltr = lam * (l0 + l1)
     t0 = 2.0 * mu * l0 + ltr
     t1 = 2.0 * mu * l1 + ltr
-    off = u00 * u10 * t0 + u01 * u11 * t1
-    tau[q, 0, 0] = u00 * u00 * t0 + u01 * u01 * t1
-    tau[q, 0, 1] = off
-    tau[q, 1, 0] = off
-    tau[q, 1, 1] = u10 * u10 * t0 + u11 * u11 * t1
+    return (
+        u00 * u00 * t0 + u01 * u01 * t1,
+        u00 * u10 * t0 + u01 * u11 * t1,
+        u10 * u10 * t0 + u11 * u11 * t1,
+    )
+
+
+@njit(cache=True)
+def tau_hencky2(tau, q, u00, u01, u10, u11, l0, l1, mu, lam):
+    """tau[q] ← U diag(2μl + λ tr l) Uᵀ (``hencky_tau_2d``)."""
+    a, b, c = hencky_tau_2d(u00, u01, u10, u11, l0, l1, mu, lam)
+    tau[q, 0, 0], tau[q, 0, 1], tau[q, 1, 0], tau[q, 1, 1] = a, b, b, c
 
 
 @njit(cache=True)
@@ -108,17 +115,10 @@ def _hencky_energy_piola_2d(F, psi, P, mu, lam):
         l0, l1 = math.log(max(abs(s0), SIGMA_MIN)), math.log(max(abs(s1), SIGMA_MIN))
         tr = l0 + l1
         psi[q] = mu * (l0 * l0 + l1 * l1) + 0.5 * lam * tr * tr
-        t0, t1 = 2.0 * mu * l0 + lam * tr, 2.0 * mu * l1 + lam * tr
-        a = u00 * u00 * t0 + u01 * u01 * t1  # τ = U diag(t) Uᵀ
-        b = u00 * u10 * t0 + u01 * u11 * t1
-        c = u10 * u10 * t0 + u11 * u11 * t1
-        f00, f01, f10, f11 = F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
-        det = f00 * f11 - f01 * f10  # P = τ cof(F) / det F, as ``piola_row``
-        inv = 1.0 / det if det != 0.0 else 0.0
-        P[q, 0, 0] = (a * f11 - b * f01) * inv
-        P[q, 0, 1] = (b * f00 - a * f10) * inv
-        P[q, 1, 0] = (b * f11 - c * f01) * inv
-        P[q, 1, 1] = (c * f00 - b * f10) * inv
+        a, b, c = hencky_tau_2d(u00, u01, u10, u11, l0, l1, mu, lam)
+        P[q, 0, 0], P[q, 0, 1], P[q, 1, 0], P[q, 1, 1] = piola_2d(
+            a, b, b, c, F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
+        )
 
 
 @njit(cache=True)

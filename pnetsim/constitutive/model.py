@@ -24,17 +24,27 @@ LOG_JP, PLASTIC_STRAIN = 0, 1
 
 
 @nb.njit(cache=True, inline="always")
+def piola_2d(t00, t01, t10, t11, f00, f01, f10, f11):
+    """P = τ F⁻ᵀ = τ cof(F) / det F of one 2×2 τ and F (row-major entries); 0 where det F = 0."""
+    det = f00 * f11 - f01 * f10
+    inv = 1.0 / det if det != 0.0 else 0.0
+    return (
+        (t00 * f11 - t01 * f01) * inv,
+        (t01 * f00 - t00 * f10) * inv,
+        (t10 * f11 - t11 * f01) * inv,
+        (t11 * f00 - t10 * f10) * inv,
+    )
+
+
+@nb.njit(cache=True, inline="always")
 def piola_row(tau, F, q, out):
     """out[q] = τ_q F_q⁻ᵀ = τ_q cof(F_q) / det F_q (2D, 3D); 0 where det F_q = 0. ``out`` may
     be ``tau`` (each row of τ is read before it is written)."""
     if F.shape[1] == 2:
-        det = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
-        inv = 1.0 / det if det != 0.0 else 0.0
-        c00, c01, c10, c11 = F[q, 1, 1], -F[q, 1, 0], -F[q, 0, 1], F[q, 0, 0]
-        for i in range(2):
-            t0, t1 = tau[q, i, 0], tau[q, i, 1]
-            out[q, i, 0] = (t0 * c00 + t1 * c10) * inv
-            out[q, i, 1] = (t0 * c01 + t1 * c11) * inv
+        out[q, 0, 0], out[q, 0, 1], out[q, 1, 0], out[q, 1, 1] = piola_2d(
+            tau[q, 0, 0], tau[q, 0, 1], tau[q, 1, 0], tau[q, 1, 1],
+            F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1],
+        )  # fmt: skip
         return
     c00 = F[q, 1, 1] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 1]
     c01 = F[q, 1, 2] * F[q, 2, 0] - F[q, 1, 0] * F[q, 2, 2]
