@@ -193,13 +193,13 @@ def apply_hessian(data: tuple, u, f) -> None:
     """f[i] += Δt² Σ_q V⁰_q Σ_j B_iqᵀ A_q B_jq u_j (ADD): the particle part of H u, on the
     slots (``ActiveSystem.node_slot`` of each node of the ghosted block; −1: no unknown);
     ``data`` from ``particle_data``."""
-    (_apply_2d if len(data) == 3 else _apply_3d)(*data, u, f)
+    (_apply_2d if u.shape[1] == 2 else _apply_3d)(*data, u, f)
 
 
 def hessian_diagonal(data: tuple, diag) -> None:
     """diag[i, γ] += Δt² Σ_q V⁰_q b_iqᵀ A^q_{γ·,γ·} b_iq (ADD): diag H's particle part, on
     the slots."""
-    (_diagonal_2d if len(data) == 3 else _diagonal_3d)(*data, diag)
+    (_diagonal_2d if diag.shape[1] == 2 else _diagonal_3d)(*data, diag)
 
 
 class HessianOperator:

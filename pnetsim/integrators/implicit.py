@@ -603,9 +603,8 @@ class ImplicitIntegrator(ParticleGridStages):
     # ------------------------------------------------------------------------------ protocol
     def progress_info(self) -> str:
         """Mean F₀ iterations (and the most in one step), Newton iterations and KSP iterations
-        per step since last call,
-        and (network energies) the fraction of particles outside the training ranges at the
-        last expansion point. Collective."""
+        per step since last call, and (network energies) the fraction of particles outside the
+        training ranges at the last expansion point. Collective."""
         outside = sum(e.outside for e in self.energies if e.relaxed and e.network is not None)
         comm = self.grid.comm
         outside = comm.allreduce(outside, op=MPI.SUM) / max(
