@@ -21,6 +21,13 @@ SAND = {
     "friction_angle": 30.0,
 }
 
+#: An elastic material (exact Newton) and a relaxed plastic one (Ψ with its expansion point).
+ELASTIC_AND_RELAXED = pytest.mark.parametrize(
+    "material",
+    [{"elasticity": "neo_hookean", "E": 1.0e4, "nu": 0.3, "rho": 1000.0}, SAND],
+    ids=["neo_hookean", "relaxed_sand"],
+)
+
 
 def _integrator(dim: int, material: dict, dt: float = 1e-3):
     data = scene_dict(
@@ -64,11 +71,7 @@ def _shifted(x: PETSc.Vec, p: PETSc.Vec, h: float) -> PETSc.Vec:
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize(
-    "material",
-    [{"elasticity": "neo_hookean", "E": 1.0e4, "nu": 0.3, "rho": 1000.0}, SAND],
-    ids=["neo_hookean", "relaxed_sand"],
-)
+@ELASTIC_AND_RELAXED
 def test_gradient_is_the_derivative_of_the_objective(dim, material):
     integ = _integrator(dim, material)
     pot = integ.potential
@@ -108,11 +111,7 @@ def test_one_energy_evaluation_serves_e_and_its_gradient_at_an_iterate():
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize(
-    "material",
-    [{"elasticity": "neo_hookean", "E": 1.0e4, "nu": 0.3, "rho": 1000.0}, SAND],
-    ids=["neo_hookean", "relaxed_sand"],
-)
+@ELASTIC_AND_RELAXED
 def test_hessian_is_the_derivative_of_the_gradient(dim, material):
     """Near F = I the elastic Hessians are SPD, so the projection changes nothing there."""
     integ = _integrator(dim, material)
@@ -163,11 +162,7 @@ def test_constrained_components_have_identity_rows_and_zero_gradient():
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize(
-    "material",
-    [{"elasticity": "neo_hookean", "E": 1.0e4, "nu": 0.3, "rho": 1000.0}, SAND],
-    ids=["neo_hookean", "relaxed_sand"],
-)
+@ELASTIC_AND_RELAXED
 def test_the_matrix_free_operator_is_the_assembled_matrix(dim, material):
     """H x and diag(H) of ``HessianOperator`` equal the AIJ matrix's, held components included."""
     integ = _integrator(dim, material)
