@@ -181,6 +181,8 @@ class RelaxedEnergy:
             H = project_spd(self.network.hessian(F, self.F0, self.h))
         else:
             H = self.model.energy_hessian(F, project=True)
+        H = np.ascontiguousarray(H)
         d2 = H.shape[1]
-        H[:, range(d2), range(d2)] += self.mu[:, None]
+        # the diagonals as one strided view: fancy indexing H[:, r, r] took 2.4 ms on sand2d
+        H.reshape(-1, d2 * d2)[:, :: d2 + 1] += self.mu[:, None]
         return H

@@ -459,6 +459,25 @@ def test_relaxed_energy_is_exact_at_the_expansion_point(material):
     np.testing.assert_array_equal(energy.h, h)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_relaxed_newton_matrix_adds_mu_s_on_the_yielding_particles_only(dim):
+    """(∂²ψ/∂F²)₊ + μ_s I where Z(F₀) ≠ F₀ (``regularize = "plastic"``), (∂²ψ/∂F²)₊ elsewhere."""
+    from pnetsim.constitutive import parse_material
+
+    model = parse_material("m", SAND, dim)
+    rng = np.random.default_rng(5)
+    F0 = np.eye(dim) + 0.2 * rng.standard_normal((64, dim, dim))
+    energy = RelaxedEnergy(model, mu_s=model.mu)
+    energy.expand(F0, model.initial_state(64))
+    assert 0 < energy.yielding < 64
+    F = F0 + 0.01 * rng.standard_normal(F0.shape)
+    expected = model.energy_hessian(F, project=True)
+    d2 = dim * dim
+    expected[:, range(d2), range(d2)] += energy.mu[:, None]
+    np.testing.assert_array_equal(energy.hessian(F), expected)
+    assert set(np.unique(energy.mu)) == {0.0, model.mu}
+
+
 def test_one_elastic_pass_serves_the_expansion_point_and_the_iterate_at_it():
     """NN = ψ: ``expand`` evaluates ψ and its stress at F₀, and the iterate that sits there
     reuses them, across expansion points too (ψ does not depend on F₀)."""
