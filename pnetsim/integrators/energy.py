@@ -33,12 +33,14 @@ import numpy as np
 from pnetsim.constitutive.model import ConstitutiveModel, piola_from_kirchhoff
 
 HessianKind = Literal["elastic", "network"]
+#: Arrays (Ψ, ∂Ψ/∂F) an energy evaluation writes into, or None for new ones.
+Outputs = tuple[np.ndarray, np.ndarray] | None
 Regularize = Literal["plastic", "all"]
 
 
 @nb.njit(cache=True)
-def _relax(F, F0, L, mu, psi, P):
-    """psi[q] += μ_q ½‖F − F₀‖² − L : F and P[q] += μ_q (F − F₀) − L, in place."""
+def _relax(F, F0, L, mu, nn, dnn, psi, P):
+    """psi[q] = nn[q] + μ_q ½‖F − F₀‖² − L : F and P[q] = dnn[q] + μ_q (F − F₀) − L."""
     d = F.shape[1]
     for q in range(F.shape[0]):
         acc = 0.0
@@ -46,8 +48,15 @@ def _relax(F, F0, L, mu, psi, P):
             for j in range(d):
                 dF = F[q, i, j] - F0[q, i, j]
                 acc += 0.5 * mu[q] * dF * dF - L[q, i, j] * F[q, i, j]
-                P[q, i, j] += mu[q] * dF - L[q, i, j]
-        psi[q] += acc
+                P[q, i, j] = dnn[q, i, j] + (mu[q] * dF - L[q, i, j])
+        psi[q] = nn[q] + acc
+
+
+def _into(values: tuple[np.ndarray, np.ndarray], out: Outputs) -> tuple[np.ndarray, np.ndarray]:
+    if out is None:
+        return values
+    out[0][:], out[1][:] = values
+    return out
 
 
 def project_spd(H: np.ndarray) -> np.ndarray:
@@ -70,9 +79,9 @@ class ElasticEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """No-op: elasticity has no expansion point."""
 
-    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Ψ(F), ∂Ψ/∂F) per particle."""
-        return self.model.energy_and_stress(F)
+    def evaluate(self, F: np.ndarray, out: Outputs = None) -> tuple[np.ndarray, np.ndarray]:
+        """(Ψ(F), ∂Ψ/∂F) per particle (into ``out`` if given)."""
+        return _into(self.model.energy_and_stress(F), out)
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         return self.model.energy_hessian(F, project=True)
@@ -97,11 +106,13 @@ class CondensedEnergy:
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """No-op: W has no expansion point."""
 
-    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(W(F; qⁿ), G(F)) per particle."""
-        return self.model.condensed_energy(F, self.state), self.model.condensed_stress(
-            F, self.state
+    def evaluate(self, F: np.ndarray, out: Outputs = None) -> tuple[np.ndarray, np.ndarray]:
+        """(W(F; qⁿ), G(F)) per particle (into ``out`` if given)."""
+        values = (
+            self.model.condensed_energy(F, self.state),
+            self.model.condensed_stress(F, self.state),
         )
+        return _into(values, out)
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
         return self.model.condensed_hessian(F, self.state, project=True)
@@ -169,11 +180,11 @@ class RelaxedEnergy:
             last = self._evaluated = (F.copy(), *values)
         return last[1], last[2]
 
-    def evaluate(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Ψ(F; F₀, h), ∂Ψ/∂F) per particle."""
+    def evaluate(self, F: np.ndarray, out: Outputs = None) -> tuple[np.ndarray, np.ndarray]:
+        """(Ψ(F; F₀, h), ∂Ψ/∂F) per particle (into ``out`` if given)."""
         nn, dnn = self._nn(F)
-        psi, P = nn.copy(), dnn.copy()
-        _relax(F, self.F0, self.L, self.mu, psi, P)
+        psi, P = out if out is not None else (np.empty_like(nn), np.empty_like(dnn))
+        _relax(F, self.F0, self.L, self.mu, nn, dnn, psi, P)
         return psi, P
 
     def hessian(self, F: np.ndarray) -> np.ndarray:

@@ -111,7 +111,7 @@ class IncrementalPotential:
         if self._evaluated_for is not None and self._evaluated_for is self._cached:
             return
         for i, sl in self.groups:
-            self.psi[sl], self.P[sl] = self.energies[i].evaluate(F[sl])
+            self.energies[i].evaluate(F[sl], out=(self.psi[sl], self.P[sl]))
         self._evaluated_for = self._cached
 
     # ------------------------------------------------------------------------ callbacks

@@ -96,7 +96,7 @@ def test_one_energy_evaluation_serves_e_and_its_gradient_at_an_iterate():
     pot, energy = integ.potential, integ.potential.energies[0]
     calls = []
     evaluate = energy.evaluate
-    energy.evaluate = lambda F: calls.append(1) or evaluate(F)
+    energy.evaluate = lambda F, out=None: calls.append(1) or evaluate(F, out)
     x, g = _random_vec(integ, 1, 0.1), integ.system.create_vec()
     e = pot.objective(None, x)
     pot.gradient(None, x, g)
