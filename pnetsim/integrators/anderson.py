@@ -3,10 +3,15 @@
 Type-II Anderson acceleration (Anderson 1965; Walker & Ni 2011, SIAM J. Numer. Anal. 49):
 with residuals f_j = Φ(x_j) − x_j and the last m differences ΔF, ΔX of residuals and iterates,
 
-    γ = argmin ‖f_j − ΔF γ‖₂,    x_{j+1} = Φ(x_j) − (ΔX + ΔF) γ.
+    γ = argmin ‖f_j − ΔF γ‖_W,    x_{j+1} = Φ(x_j) − (ΔX + ΔF) γ,
 
-The m×m normal equations are summed over ranks (one allreduce per iteration), with a small
-Tikhonov term for nearly dependent columns. The fixed point is unchanged; only the path is.
+in the norm ‖f‖²_W = Σ_i w_i f_i² of the given weights (Euclidean without). The implicit
+solver weighs each velocity DOF by its node's mass, so that γ minimizes the kinetic energy of
+the residual, the norm of the problem's inertia, rather than counting a light node at a body's
+edge like a full one (bench/README.md: snow2d 4.1 → 3.3 F₀ iterations per step, its worst step
+39 → 17). The m×m normal equations are summed over ranks (one allreduce per iteration), with
+a small Tikhonov term for nearly dependent columns. The fixed point is unchanged; only the path
+is.
 """
 
 from __future__ import annotations
@@ -27,8 +32,8 @@ class Anderson:
         self._dX: list[np.ndarray] = []
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
-    def mix(self, x: np.ndarray, phi: np.ndarray) -> np.ndarray:
-        """The next iterate from x_j and Φ(x_j). Collective."""
+    def mix(self, x: np.ndarray, phi: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+        """The next iterate from x_j and Φ(x_j), mixed in the ``weight`` norm. Collective."""
         f = phi - x
         if self.depth == 0:
             return phi
@@ -42,8 +47,9 @@ class Anderson:
         if not self._dF:
             return phi
         dF = np.stack(self._dF)
-        gram = self.comm.allreduce(dF @ dF.T, op=MPI.SUM)
-        rhs = self.comm.allreduce(dF @ f, op=MPI.SUM)
+        WdF = dF if weight is None else dF * weight
+        gram = self.comm.allreduce(WdF @ dF.T, op=MPI.SUM)
+        rhs = self.comm.allreduce(WdF @ f, op=MPI.SUM)
         gram += 1e-12 * max(np.trace(gram), 1e-300) * np.eye(len(self._dF))
         gamma = np.linalg.solve(gram, rhs)
         return phi - gamma @ (np.stack(self._dX) + dF)

@@ -530,7 +530,7 @@ class ImplicitIntegrator(ParticleGridStages):
             if moved_walls or (previous_change and change > 2.0 * previous_change):
                 self._anderson.reset()  # the map changed, or mixing overshot: restart plain
             else:
-                x[:] = self._anderson.mix(start, x)
+                x[:] = self._anderson.mix(start, x, self.system.dof_mass)
                 x[self._held] = 0.0
             self.potential.expand(self.potential.deform(self._X))
         else:

@@ -643,6 +643,17 @@ def test_designs_reach_the_same_step(nesting, anderson):
     imp.destroy()
 
 
+def test_the_f0_loop_mixes_in_the_norm_of_the_node_masses():
+    """Anderson's least squares weighs each velocity DOF by its node's mass."""
+    scene, imp = build(_column(tolerance=1e-4), comm=MPI.COMM_SELF)
+    weights = []
+    mix = imp._anderson.mix
+    imp._anderson.mix = lambda x, phi, weight=None: weights.append(weight) or mix(x, phi, weight)
+    imp.step(scene.integrator.dt)
+    assert weights and all(w is imp.system.dof_mass for w in weights)
+    imp.destroy()
+
+
 @pytest.mark.mpi
 def test_the_volume_criterion_weighs_each_node_change_by_the_share_of_its_cell_filled():
     """criterion = "volume": a change of 1 m/s at DOF i counts as φ_i = min(1, V_i/Δx^d). With
