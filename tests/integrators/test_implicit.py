@@ -735,7 +735,7 @@ def test_the_volume_criterion_reaches_the_same_step_when_tight():
 @pytest.mark.mpi
 def test_matrix_free_and_assembled_newton_reach_the_same_steps():
     """The same Newton steps, whichever way H is applied: positions agree to the tolerance."""
-    data = _column(tolerance=1e-9)
+    data = _column(tolerance=1e-7)  # above the energy line search's resolution (docs/scenes.md)
     data["bodies"][0].update(lower=[0.42, 3 / 32], upper=[0.62, 0.4])  # across the split
     runs = []
     for matrix_free in ("true", "false"):
