@@ -19,7 +19,6 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import replace
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -46,20 +45,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from mpi4py import MPI
 
-    from pnetsim.bench_implicit import ROOT, SCENES, _load
-    from pnetsim.boundary import Walls
-    from pnetsim.config import EnergyConfig
-    from pnetsim.integrators import ImplicitIntegrator
-    from pnetsim.sampling import sample_particles
-    from pnetsim.simulation import grid_for_scene
+    from pnetsim.bench_implicit import elastic_case
 
-    path, dt, _, _, dx_factor = SCENES[args.case]
-    scene = _load(ROOT / path, dt, dx_factor)
-    scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
-    grid = grid_for_scene(scene, MPI.COMM_SELF)
-    particles, n = sample_particles(scene, grid)
-    walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
-    integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
+    integ, scene, n = elastic_case(args.case, MPI.COMM_SELF)
+    dt = scene.integrator.dt
+    grid = integ.grid
     for _ in range(args.steps):
         integ.step(dt)
     pot, X, G = integ.potential, integ._X, integ._G

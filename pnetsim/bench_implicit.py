@@ -88,6 +88,28 @@ def _load(path: Path, dt: float, dx_factor: float):
     return scene_from_dict(data, source=path.read_text(), base_dir=path.parent)
 
 
+def elastic_case(case: str, comm):
+    """A bench case's implicit integrator with NN = ψ for every plastic material, on ``comm``:
+    ``(integrator, scene, particle count)`` (the scene at the case's implicit Δt), for the
+    scripts in ``bench/`` that time its parts. The caller destroys the integrator and
+    ``integrator.grid``."""
+    from dataclasses import replace
+
+    from pnetsim.boundary import Walls
+    from pnetsim.config import EnergyConfig
+    from pnetsim.integrators import ImplicitIntegrator
+    from pnetsim.sampling import sample_particles
+    from pnetsim.simulation import grid_for_scene
+
+    path, dt, _, _, dx_factor = SCENES[case]
+    scene = _load(ROOT / path, dt, dx_factor)
+    scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
+    grid = grid_for_scene(scene, comm)
+    particles, n = sample_particles(scene, grid)
+    walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
+    return ImplicitIntegrator.from_scene(scene, grid, particles, walls), scene, n
+
+
 def _overrides(pairs: list[str], config) -> dict:
     """``KEY=VALUE`` pairs for ``[integrator]`` keys, typed like the field's default."""
     out = {}

@@ -2,7 +2,14 @@
 
 import pytest
 
-from pnetsim.bench_implicit import RECORD_PREFIX, ROOT, SCENES, _load, split_worker_output
+from pnetsim.bench_implicit import (
+    RECORD_PREFIX,
+    ROOT,
+    SCENES,
+    _load,
+    elastic_case,
+    split_worker_output,
+)
 
 
 @pytest.mark.parametrize("case", sorted(SCENES))
@@ -35,3 +42,15 @@ def test_the_worker_record_is_found_among_what_petsc_options_print():
     assert record == {"K": 3.5}
     assert rest == "  0 SNES Function norm 1.0\n---- PETSc Performance Summary"
     assert split_worker_output("no record here")[0] is None
+
+
+def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
+    """``elastic_case`` (bench/step_parts.py, bench/assembly_bench.py): the case's scene at
+    its implicit Δt, every plastic material relaxed around NN = ψ, no network loaded."""
+    from mpi4py import MPI
+
+    integ, scene, n = elastic_case("snow2d", MPI.COMM_SELF)
+    assert scene.integrator.dt == SCENES["snow2d"][1] and n == len(integ.particles)
+    assert all(e.relaxed and e.network is None for e in integ.energies)
+    integ.destroy()
+    integ.grid.destroy()
