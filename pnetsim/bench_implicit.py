@@ -17,8 +17,9 @@ and the wall-time split by stage; ``mat``: how often the matrix and its pattern 
 the timed steps (each time the active set changed; 0 matrix-free, where nothing is assembled);
 ``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton matrix (``op``: ``mf``
 applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG; ``-pnetsim_matrix_free``).
-Extra cases: ``sand2d_coarse`` (Δx doubled: KSP iterations at two
-resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the 2-rank speedup),
+Extra cases: ``sand2d_coarse`` and ``sand2d_fine`` (Δx doubled and halved, 10 steps: KSP
+iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the
+2-rank speedup),
 ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
 of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
 memory against particle count,
@@ -47,7 +48,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Scene file, implicit Δt, implicit steps timed (after one warm-up step), explicit steps,
-#: and a factor on the scene's Δx (``sand2d_coarse``: the KSP iterations at two resolutions).
+#: and a factor on the scene's Δx (``sand2d_coarse``, ``sand2d_fine``: the KSP iterations at
+#: three resolutions; ``sand2d_fine``'s c Δt / Δx = 7.5 also tests the 2D matrix-free default).
 SCENES = {
     "sand2d": ("runs/sand2d.toml", 1e-3, 40, 200, 1.0),
     "snow2d": ("runs/snow2d.toml", 1e-3, 40, 200, 1.0),
@@ -55,6 +57,7 @@ SCENES = {
     "metal2d_stiff": ("runs/metal2d_stiff.toml", 1e-2, 10, 200, 1.0),
     "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
     "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
+    "sand2d_fine": ("runs/sand2d.toml", 1e-3, 10, 50, 0.5),
     "sand3d": ("runs/sand3d.toml", 1e-3, 5, 20, 1.0),
     "sand3d_medium": ("runs/sand3d.toml", 1e-3, 2, 5, 0.8),
     "sand3d_fine": ("runs/sand3d.toml", 1e-3, 2, 5, 0.5),
