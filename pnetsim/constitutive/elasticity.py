@@ -151,10 +151,33 @@ def _neo_hookean_tau(F, out, mu, lam, borden):
         neo_hookean_tau_row(F, q, out, mu, lam, borden)
 
 
+@njit(cache=True, inline="always")
+def neo_hookean_tau_2d(f00, f01, f10, f11, mu, lam, borden):
+    """(τ₀₀, τ₀₁, τ₁₁) of ``neo_hookean_tau_row`` for one 2D F, J_c = max(det F, J_MIN):
+    μ(b − I) + λ log J_c I, or (Borden) μ J_c⁻¹ dev b + (κ/2)(J_c² − 1) I, b = FFᵀ."""
+    jc = max(f00 * f11 - f01 * f10, J_MIN)
+    b00 = f00 * f00 + f01 * f01
+    b01 = f00 * f10 + f01 * f11
+    b11 = f10 * f10 + f11 * f11
+    if borden:
+        scale = mu / jc
+        diag = -0.5 * scale * (b00 + b11) + 0.5 * (2.0 / 3.0 * mu + lam) * (jc * jc - 1.0)
+    else:
+        scale = mu
+        diag = -mu + lam * math.log(jc)
+    return scale * b00 + diag, scale * b01, scale * b11 + diag
+
+
 @njit(cache=True)
 def neo_hookean_tau_row(F, q, out, mu, lam, borden):
     """out[q] ← μ(b − I) + λ log J_c I, or (Borden) μ J_c^{-2/d} dev b + (κ/2)(J_c² − 1) I."""
     d = F.shape[1]
+    if d == 2:
+        a, b, c = neo_hookean_tau_2d(
+            F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1], mu, lam, borden
+        )
+        out[q, 0, 0], out[q, 0, 1], out[q, 1, 0], out[q, 1, 1] = a, b, b, c
+        return
     kappa = 2.0 / 3.0 * mu + lam
     jc = max(_det(F, q, d), J_MIN)
     trb = 0.0
@@ -178,6 +201,23 @@ def neo_hookean_tau_row(F, q, out, mu, lam, borden):
                 v += diag
             out[q, i, j] = v
             out[q, j, i] = v
+
+
+@njit(cache=True)
+def _neo_hookean_energy_piola_2d(F, psi, P, mu, lam, borden):
+    """``_neo_hookean_energy_piola`` in 2D, written out (the generic loop ran at half speed)."""
+    kappa = 2.0 / 3.0 * mu + lam
+    for q in range(F.shape[0]):
+        f00, f01, f10, f11 = F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
+        jc = max(f00 * f11 - f01 * f10, J_MIN)
+        trc = f00 * f00 + f01 * f01 + f10 * f10 + f11 * f11
+        logj = math.log(jc)
+        if borden:
+            psi[q] = 0.5 * mu * (trc / jc - 2.0) + 0.5 * kappa * (0.5 * (jc * jc - 1.0) - logj)
+        else:
+            psi[q] = 0.5 * mu * (trc - 2.0) - mu * logj + 0.5 * lam * logj * logj
+        a, b, c = neo_hookean_tau_2d(f00, f01, f10, f11, mu, lam, borden)
+        P[q, 0, 0], P[q, 0, 1], P[q, 1, 0], P[q, 1, 1] = piola_2d(a, b, b, c, f00, f01, f10, f11)
 
 
 @njit(cache=True)
@@ -342,7 +382,8 @@ class NeoHookean(ElasticModel):
     def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         check_batch(F, self.dim)
         psi, P = np.empty(F.shape[0]), np.empty_like(F)
-        _neo_hookean_energy_piola(F, psi, P, self._mu, self._lam, False)
+        kernel = _neo_hookean_energy_piola_2d if self.dim == 2 else _neo_hookean_energy_piola
+        kernel(F, psi, P, self._mu, self._lam, False)
         return psi, P
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
@@ -377,7 +418,8 @@ class NeoHookeanBorden(ElasticModel):
     def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         check_batch(F, self.dim)
         psi, P = np.empty(F.shape[0]), np.empty_like(F)
-        _neo_hookean_energy_piola(F, psi, P, self._mu, self._lam, True)
+        kernel = _neo_hookean_energy_piola_2d if self.dim == 2 else _neo_hookean_energy_piola
+        kernel(F, psi, P, self._mu, self._lam, True)
         return psi, P
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
