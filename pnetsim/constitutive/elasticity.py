@@ -205,7 +205,8 @@ def neo_hookean_tau_row(F, q, out, mu, lam, borden):
 
 @njit(cache=True)
 def _neo_hookean_energy_piola_2d(F, psi, P, mu, lam, borden):
-    """``_neo_hookean_energy_piola`` in 2D, written out (the generic loop ran at half speed)."""
+    """``_neo_hookean_energy_piola`` in 2D, written out (the generic-d loop ran 2D 3–5× slower:
+    bench/hessian_bench.py)."""
     kappa = 2.0 / 3.0 * mu + lam
     for q in range(F.shape[0]):
         f00, f01, f10, f11 = F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]

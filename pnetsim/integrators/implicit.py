@@ -85,10 +85,11 @@ MATRIX_FREE_OPTION = "pnetsim_matrix_free"
 #: scene's stiffest material is at most this. The mass then dominates the Newton matrix, and
 #: Jacobi-CG needs a few more iterations than GAMG, each the cost of a ∇E evaluation, where
 #: assembling costs O(3^{2d}) per particle and GAMG a set-up per step: ×3 more in 3D.
-#: Measured (bench/README.md, "Where it stands now"): 2D sand2d (3.8) and snow2d (5.05)
-#: faster matrix-free, metal2d (30) as fast, metal2d_stiff (9.4e3) fails at the F₀ loop's cap;
-#: 3D sand3d (0.94), snow3d (2.5) and metal3d (9.3) faster. (snow2d was slower matrix-free
-#: until the F₀ loop's Anderson mixing weighed nodes by mass: it hit the loop's cap.)
+#: Measured (bench/README.md, "Where it stands now"): 2D sand2d (3.8), snow2d (5.05) and
+#: sand2d_fine (7.5) faster matrix-free, metal2d (30) as fast, metal2d_stiff (9.4e3) fails
+#: at the F₀ loop's cap; 3D sand3d (0.94), snow3d (2.5) and metal3d (9.3) faster. (snow2d
+#: was slower matrix-free until the F₀ loop's Anderson mixing weighed nodes by mass: it hit
+#: the loop's cap.)
 MATRIX_FREE_CFL = {2: 10.0, 3: 13.5}
 #: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
 MATRIX_FREE_PCS = ("jacobi", "none")
