@@ -8,7 +8,7 @@ with residuals f_j = Φ(x_j) − x_j and the last m differences ΔF, ΔX of resi
 in the norm ‖f‖²_W = Σ_i w_i f_i² of the given weights (Euclidean without). The implicit
 solver weighs each velocity DOF by its node's mass, so that γ minimizes the kinetic energy of
 the residual, the norm of the problem's inertia, rather than counting a light node at a body's
-edge like a full one (bench/README.md: snow2d 4.1 → 3.3 F₀ iterations per step, its worst step
+edge like a full one (bench/README.md: snow2d 4.2 → 3.2 F₀ iterations per step, its worst step
 39 → 17). The m×m normal equations are summed over ranks (one allreduce per iteration), with
 a small Tikhonov term for nearly dependent columns. The fixed point is unchanged; only the path
 is.
