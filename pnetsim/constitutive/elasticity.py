@@ -242,6 +242,11 @@ def _neo_hookean_energy_piola(F, psi, P, mu, lam, borden):
         piola_row(P, F, q, P)
 
 
+#: The (2D, 3D) kernels ``kernel(F, psi, P, μ, λ, ...)`` of each model's ``energy_and_stress``.
+_HENCKY_ENERGY_PIOLA = (_hencky_energy_piola_2d, _hencky_energy_piola_3d)
+_NEO_HOOKEAN_ENERGY_PIOLA = (_neo_hookean_energy_piola_2d, _neo_hookean_energy_piola)
+
+
 # --------------------------------------------------------------------------- models
 
 
@@ -270,6 +275,13 @@ class ElasticModel(ConstitutiveModel):
     @property
     def lam(self) -> float:
         return self._lam
+
+    def _compiled_energy_and_stress(self, F: np.ndarray, kernels: tuple, *args) -> tuple:
+        """``energy_and_stress`` by the model's (2D, 3D) compiled pair of kernels."""
+        check_batch(F, self.dim)
+        psi, P = np.empty(F.shape[0]), np.empty_like(F)
+        kernels[self.dim - 2](F, psi, P, self._mu, self._lam, *args)
+        return psi, P
 
     def __repr__(self) -> str:
         params = ", ".join(f"{k}={v!r}" for k, v in self._params().items())
@@ -347,11 +359,7 @@ class StVKHencky(ElasticModel):
         return self._mu * (eps**2).sum(axis=1) + 0.5 * self._lam * eps.sum(axis=1) ** 2
 
     def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        check_batch(F, self.dim)
-        psi, P = np.empty(F.shape[0]), np.empty_like(F)
-        kernel = _hencky_energy_piola_2d if self.dim == 2 else _hencky_energy_piola_3d
-        kernel(F, psi, P, self._mu, self._lam)
-        return psi, P
+        return self._compiled_energy_and_stress(F, _HENCKY_ENERGY_PIOLA)
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         eps = np.log(np.maximum(np.abs(sigma), SIGMA_MIN))
@@ -381,11 +389,7 @@ class NeoHookean(ElasticModel):
         return 0.5 * self._mu * (trc - self.dim) - self._mu * logj + 0.5 * self._lam * logj**2
 
     def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        check_batch(F, self.dim)
-        psi, P = np.empty(F.shape[0]), np.empty_like(F)
-        kernel = _neo_hookean_energy_piola_2d if self.dim == 2 else _neo_hookean_energy_piola
-        kernel(F, psi, P, self._mu, self._lam, False)
-        return psi, P
+        return self._compiled_energy_and_stress(F, _NEO_HOOKEAN_ENERGY_PIOLA, False)
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         logj = np.log(np.maximum(np.prod(sigma, axis=1, keepdims=True), J_MIN))
@@ -417,11 +421,7 @@ class NeoHookeanBorden(ElasticModel):
         return dev + 0.5 * self.kappa * (0.5 * (J**2 - 1.0) - np.log(J))
 
     def energy_and_stress(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        check_batch(F, self.dim)
-        psi, P = np.empty(F.shape[0]), np.empty_like(F)
-        kernel = _neo_hookean_energy_piola_2d if self.dim == 2 else _neo_hookean_energy_piola
-        kernel(F, psi, P, self._mu, self._lam, True)
-        return psi, P
+        return self._compiled_energy_and_stress(F, _NEO_HOOKEAN_ENERGY_PIOLA, True)
 
     def principal_kirchhoff(self, sigma: np.ndarray) -> np.ndarray:
         d = self.dim
