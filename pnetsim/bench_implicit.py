@@ -11,12 +11,14 @@ It prints K = (wall time of one implicit step) / (one explicit step), the ratio 
 per simulated second (explicit at its limit / implicit; > 1 means implicit is faster), the mean
 F₀ iterations per step and the most in one step (``fpmax``), Newton iterations per solve, KSP
 iterations per Newton iteration, objective evaluations (line search) per Newton iteration, the
-median F₀ contraction factor, the cutbacks (steps that failed and were retried), the growth of
-peak memory per particle once the implicit solver exists (matrix, blocks, work arrays: kB/p),
-and the wall-time split by stage; ``mat``: how often the matrix and its pattern were rebuilt in
-the timed steps (each time the active set changed; 0 matrix-free, where nothing is assembled);
-``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton matrix (``op``: ``mf``
-applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG; ``-pnetsim_matrix_free``).
+median F₀ contraction factor, the share of plastic particles whose F₀ yields (``yld``, averaged
+over the expansion points: where a network energy runs), the cutbacks (steps that failed and
+were retried), the growth of peak memory per particle once the implicit solver exists (matrix,
+blocks, work arrays: kB/p), and the wall-time split by stage; ``mat``: how often the matrix and
+its pattern were rebuilt in the timed steps (each time the active set changed; 0 matrix-free,
+where nothing is assembled); ``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton
+matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG;
+``-pnetsim_matrix_free``).
 Extra cases: ``sand2d_coarse`` and ``sand2d_fine`` (Δx doubled and halved, 10 steps: KSP
 iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the
 2-rank speedup),
@@ -202,12 +204,14 @@ def _worker(
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     implicit = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
     evals0, rebuilds0 = dict(implicit.potential.evaluations), 0
+    yield0 = dict(implicit.potential.yielding)
     try:
         implicit.step(dt_implicit)  # warm-up: compilation, first GAMG set-up
         implicit.stats.update(dict.fromkeys(implicit.stats, 0))
         implicit.contraction.clear()
         implicit.fixed_point_counts.clear()
         evals0 = dict(implicit.potential.evaluations)
+        yield0 = dict(implicit.potential.yielding)
         rebuilds0 = implicit.system.rebuilds
         t_implicit = timed(implicit, dt_implicit, n_implicit, 0)
         failure = None
@@ -216,6 +220,9 @@ def _worker(
     s = implicit.stats
     evals = {k: implicit.potential.evaluations[k] - evals0[k] for k in evals0}
     contraction = comm.allgather(implicit.contraction)[0]
+    tally = {
+        k: comm.allreduce(v - yield0[k], op=MPI.SUM) for k, v in implicit.potential.yielding.items()
+    }
     stages = {k: comm.allreduce(v, op=MPI.MAX) / n_implicit for k, v in log.WALL.items()}
     grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0  # KiB on Linux
     memory = comm.allreduce(1024.0 * grown, op=MPI.SUM) / n_total
@@ -245,6 +252,7 @@ def _worker(
                     "ksp_per_newton": s["ksp"] / newton,
                     "objective_per_newton": evals["objective"] / newton,
                     "contraction": float(np.median(contraction)) if contraction else None,
+                    "yielding": tally["yielding"] / tally["relaxed"] if tally["relaxed"] else None,
                     "cutbacks": s["cutbacks"],
                     "rebuilds": implicit.system.rebuilds - rebuilds0,
                     "stages": stages,
@@ -316,11 +324,12 @@ def run_implicit_benchmark(
     )
     head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
             f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'fpmax':>6}"
-            f"{'nt/fp':>6}{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>9}"
+            f"{'nt/fp':>6}{'ksp/nt':>7}{'obj/nt':>7}{'contr':>6}{'yld':>5}{'cut':>4}{'kB/p':>8}{'mat':>5}{'cfl':>9}"
             f"{'op':>4}")  # fmt: skip
     print(head)
     for r in records:
         contraction = f"{r['contraction']:.2f}" if r["contraction"] is not None else "-"
+        yielding = f"{r['yielding']:.2f}" if r.get("yielding") is not None else "-"
         print(
             f"{r['case']:<14}{r['particles']:>9}{r['dofs']:>7}{r['steps']:>6}"
             f"{r['dt_implicit']:>8.0e}"
@@ -328,7 +337,7 @@ def run_implicit_benchmark(
             f"{r['K']:>7.1f}{r['speed_ratio']:>7.2f}{r['fixed_point']:>6.1f}"
             f"{r['fixed_point_max']:>6}"
             f"{r['newton_per_solve']:>6.1f}{r['ksp_per_newton']:>7.1f}"
-            f"{r['objective_per_newton']:>7.1f}{contraction:>6}{r['cutbacks']:>4}"
+            f"{r['objective_per_newton']:>7.1f}{contraction:>6}{yielding:>5}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"
             f"{r['implicit_cfl']:>9.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
         )

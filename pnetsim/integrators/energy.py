@@ -12,6 +12,12 @@
   ``NN`` is a TorchScript PlasticityNet or, for ``energy = "elastic"``, NN(F, F₀; h) = ψ(F).
   At F = F₀ the stress is G(F₀) whatever NN is, so the fixed point F₀ = F(v) is exact.
 
+The network runs only on the particles whose F₀ the return mapping moves (Z(F₀) ≠ F₀). On the
+others G(F₀) = ∂ψ/∂F(F₀), so NN = ψ makes Ψ = ψ there: the exact energy of a particle that stays
+elastic, where a network would only approximate it, at a fraction of the cost. Which particles
+use which NN is fixed with F₀, so Ψ stays smooth during each minimization (bench/README.md:
+the network's cost scales with the yielding share, 8–56 % of the particles on the 2D decks).
+
 μ_s acts where it is needed (``regularize = "plastic"``, the default): on particles whose
 F₀ the return mapping moves (Z(F₀) ≠ F₀). Elsewhere NN = ψ is the exact energy and μ_s would
 only slow the F₀ loop down (it contracts by about μ_s/(μ_s + k + h) per iteration even in
@@ -19,8 +25,9 @@ elastic regions); ``"all"`` regularizes every particle, as the paper does.
 
 The Newton matrix uses each particle's ∂²Ψ/∂F² projected to SPD: for ``"elastic"`` that is
 the analytic projected ∂²ψ/∂F² + μ_s I; for a network, ``hessian = "network"`` takes the
-network's exact Hessian (eigen-projected), ``"elastic"`` the material's analytic one + μ_s I
-(cheaper; the exact gradient and the energy line search keep Newton a descent method).
+network's exact Hessian (eigen-projected) where it runs, ``"elastic"`` the material's analytic
+one + μ_s I (cheaper; the exact gradient and the energy line search keep Newton a descent
+method).
 """
 
 from __future__ import annotations
@@ -140,44 +147,46 @@ class RelaxedEnergy:
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
         self.outside = 0
+        self._plastic: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q, F₀, h)
         self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last evaluation
 
     def begin(self, state: np.ndarray) -> None:
         """No-op: h comes with each expansion point."""
 
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
-        """Set the expansion point: h ← state of Z(F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the
-        per-particle μ_s (``regularize = "plastic"``: only where Z(F₀) ≠ F₀)."""
-        if self.network is not None:  # its values belong to the old expansion point
-            self._evaluated = None
+        """Set the expansion point: h ← state of Z(F₀), the particles the network runs on (Z(F₀)
+        ≠ F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the per-particle μ_s (``regularize =
+        "plastic"``: only where Z(F₀) ≠ F₀)."""
         self.F0 = F0.copy()
         Z, h = F0.copy(), state.copy()
         tau = np.empty_like(F0)
         self.model.return_map(Z, h, tau_out=tau)
         G = piola_from_kirchhoff(tau, F0)
         self.h = h
+        dZ = Z - F0  # ‖Z − F₀‖ > 1e-12 ‖F₀‖ (Frobenius; einsum is 8x faster than max)
+        moved = np.einsum("qij,qij->q", dZ, dZ) > 1e-24 * np.einsum("qij,qij->q", F0, F0)
+        self.yielding = int(moved.sum())
+        if self.network is not None:  # its values belong to the old expansion point
+            self._evaluated = None
+            q = np.flatnonzero(moved)
+            self._plastic = (q, self.F0[q], h[q])
+            # particles whose F₀ or h the network was not trained on
+            self.outside = round(self.network.out_of_range(F0[q], h[q]) * q.size)
         self.L = self._nn(F0)[1] - G
-        if self.network is not None:  # particles whose F₀ or h the network was not trained on
-            self.outside = round(self.network.out_of_range(F0, h) * F0.shape[0])
-        if self.regularize == "all":
-            self.mu = np.full(F0.shape[0], self.mu_s)
-        else:
-            dZ = Z - F0  # ‖Z − F₀‖ > 1e-12 ‖F₀‖ (Frobenius; einsum is 8x faster than max)
-            moved = np.einsum("qij,qij->q", dZ, dZ) > 1e-24 * np.einsum("qij,qij->q", F0, F0)
-            self.mu = np.where(moved, self.mu_s, 0.0)
-            self.yielding = int(moved.sum())
+        self.mu = np.full(F0.shape[0], self.mu_s) if self.regularize == "all" else moved * self.mu_s
 
     def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(NN, ∂NN/∂F) at ``F``: one network pass, or ψ and its stress in one compiled pass.
-        The last is kept while ``F`` stays (and, for a network, the expansion point): ``expand``
-        evaluates at F₀, where the next iterate sits, and SNES asks for E and ∇E there."""
+        """(NN, ∂NN/∂F) at ``F``: ψ and its stress in one compiled pass, overwritten on the
+        yielding particles by one network pass. The last is kept while ``F`` stays (and, for a
+        network, the expansion point): ``expand`` evaluates at F₀, where the next iterate sits,
+        and SNES asks for E and ∇E there."""
         last = self._evaluated
         if last is None or not np.array_equal(last[0], F):
-            if self.network is None:
-                values = self.model.energy_and_stress(F)
-            else:
-                values = self.network.gradient(F, self.F0, self.h)
-            last = self._evaluated = (F.copy(), *values)
+            nn, dnn = self.model.energy_and_stress(F)
+            if self.network is not None and self._plastic[0].size:
+                q, F0, h = self._plastic
+                nn[q], dnn[q] = self.network.gradient(F[q], F0, h)
+            last = self._evaluated = (F.copy(), nn, dnn)
         return last[1], last[2]
 
     def evaluate(self, F: np.ndarray, out: Outputs = None) -> tuple[np.ndarray, np.ndarray]:
@@ -188,11 +197,10 @@ class RelaxedEnergy:
         return psi, P
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
-        if self.network is not None and self.hessian_kind == "network":
-            H = project_spd(self.network.hessian(F, self.F0, self.h))
-        else:
-            H = self.model.energy_hessian(F, project=True)
-        H = np.ascontiguousarray(H)
+        H = np.ascontiguousarray(self.model.energy_hessian(F, project=True))
+        if self.network is not None and self.hessian_kind == "network" and self._plastic[0].size:
+            q, F0, h = self._plastic
+            H[q] = project_spd(self.network.hessian(F[q], F0, h))
         d2 = H.shape[1]
         # the diagonals as one strided view: fancy indexing H[:, r, r] took 2.4 ms on sand2d
         H.reshape(-1, d2 * d2)[:, :: d2 + 1] += self.mu[:, None]

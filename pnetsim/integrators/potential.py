@@ -39,6 +39,9 @@ class IncrementalPotential:
         self._evaluated_for: np.ndarray | None = None  # the cached x ``psi``, ``P`` belong to
         self._reaction_for: np.ndarray | None = None  # the cached x ``reaction`` belongs to
         self.evaluations = {"objective": 0, "gradient": 0, "hessian": 0}
+        #: Summed over expansion points (local): particles of relaxed energies whose F₀ the
+        #: return mapping moves (where a network runs), and all particles of relaxed energies.
+        self.yielding = {"yielding": 0, "relaxed": 0}
         #: Assemble the Hessian once per step (and after an active-set change) and keep it:
         #: an unchanged matrix also keeps its preconditioner (PETSc skips PCSetUp).
         self.lag_per_step = False
@@ -101,7 +104,11 @@ class IncrementalPotential:
     def expand(self, F0: np.ndarray) -> None:
         """Move every relaxed energy's expansion point to ``F0`` (h from Z(F₀))."""
         for i, sl in self.groups:
-            self.energies[i].expand(F0[sl], self.p.state[sl])
+            energy = self.energies[i]
+            energy.expand(F0[sl], self.p.state[sl])
+            if energy.relaxed:
+                self.yielding["yielding"] += energy.yielding
+                self.yielding["relaxed"] += F0[sl].shape[0]
         self._evaluated_for = self._reaction_for = None  # the energy changed
 
     def evaluate(self, X: PETSc.Vec) -> None:

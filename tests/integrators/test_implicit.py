@@ -505,8 +505,9 @@ def test_one_elastic_pass_serves_the_expansion_point_and_the_iterate_at_it():
 
 
 def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
-    """The network runs once per F and expansion point: ``expand`` evaluates it at F₀, where
-    the first iterate after an expansion sits, and the cached values are the uncached ones."""
+    """The network runs once per F and expansion point, on the particles whose F₀ yields only:
+    ``expand`` evaluates it at F₀, where the first iterate after an expansion sits, and the
+    cached values are the uncached ones. Elsewhere NN = ψ, so Ψ = ψ exactly."""
     from pnetsim.constitutive import parse_material
     from pnetsim.nn import load_energy, random_energy
 
@@ -514,29 +515,61 @@ def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     network = load_energy(random_energy(model, tmp_path / "random.pt"), model)
     calls = []
     gradient = network.gradient
-    network.gradient = lambda *a: calls.append(1) or gradient(*a)
+    network.gradient = lambda *a: calls.append(a[0].shape[0]) or gradient(*a)
     rng = np.random.default_rng(2)
-    F0 = np.eye(2) + 0.05 * rng.standard_normal((50, 2, 2))
+    F0 = np.eye(2) + 0.2 * rng.standard_normal((50, 2, 2))
     energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
     energy.expand(F0, model.initial_state(50))
-    assert len(calls) == 1
+    yielding = energy.mu > 0
+    assert 0 < energy.yielding == yielding.sum() < 50
+    assert calls == [energy.yielding]
     energy.evaluate(F0)
     assert len(calls) == 1
     F = F0 + 0.01 * rng.standard_normal(F0.shape)
     psi, P = energy.evaluate(F)
-    assert len(calls) == 2
-    nn, dnn = gradient(F, energy.F0, energy.h)
+    assert calls == [energy.yielding] * 2
+    nn, dnn = model.energy_and_stress(F)
+    nn[yielding], dnn[yielding] = gradient(F[yielding], energy.F0[yielding], energy.h[yielding])
     dF = F - energy.F0
     expected = nn - np.einsum("qij,qij->q", energy.L, F) + 0.5 * energy.mu * (dF * dF).sum((1, 2))
     np.testing.assert_allclose(psi, expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
     expected = dnn - energy.L + energy.mu[:, None, None] * dF
     np.testing.assert_allclose(P, expected, rtol=1e-13, atol=1e-13 * np.abs(expected).max())
+    psi_elastic, P_elastic = model.energy_and_stress(F)
+    np.testing.assert_allclose(psi[~yielding], psi_elastic[~yielding], rtol=1e-12)
+    np.testing.assert_allclose(P[~yielding], P_elastic[~yielding], rtol=1e-12, atol=1e-9)
     energy.evaluate(F + 1e-3)  # another F
     assert len(calls) == 3
     energy.expand(F, model.initial_state(50))  # a new expansion point: F + 1e-3 is evaluated anew
     before = len(calls)
     energy.evaluate(F + 1e-3)
     assert len(calls) == before + 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_network_newton_matrix_is_the_network_hessian_where_it_runs(tmp_path, dim):
+    """``hessian = "network"``: (∂²NN/∂F²)₊ + μ_s I on the yielding particles, (∂²ψ/∂F²)₊ on
+    the others, where Ψ = ψ."""
+    from pnetsim.constitutive import parse_material
+    from pnetsim.integrators.energy import project_spd
+    from pnetsim.nn import load_energy, random_energy
+
+    model = parse_material("m", SAND, dim)
+    network = load_energy(random_energy(model, tmp_path / "random.pt"), model)
+    rng = np.random.default_rng(3)
+    F0 = np.eye(dim) + 0.2 * rng.standard_normal((40, dim, dim))
+    energy = RelaxedEnergy(model, mu_s=model.mu, network=network, hessian="network")
+    energy.expand(F0, model.initial_state(40))
+    q = energy.mu > 0
+    assert 0 < q.sum() < 40
+    F = F0 + 0.01 * rng.standard_normal(F0.shape)
+    expected = model.energy_hessian(F, project=True)
+    expected[q] = project_spd(network.hessian(F[q], energy.F0[q], energy.h[q]))
+    d2 = dim * dim
+    expected[:, range(d2), range(d2)] += energy.mu[:, None]
+    np.testing.assert_allclose(
+        energy.hessian(F), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max()
+    )
 
 
 def _column(dim: int = 2, **integrator) -> dict:
@@ -549,6 +582,20 @@ def _column(dim: int = 2, **integrator) -> dict:
         integrator={"dt": 1e-3, "type": "implicit", **integrator},
         time={"end": 0.1},
     )
+
+
+def test_the_potential_tallies_the_yielding_share_of_every_expansion_point():
+    """``potential.yielding`` (the bench's ``yld``): each F₀ iteration expands once per step's
+    particle set, and the yielding count is the particles whose F₀ the return mapping moves."""
+    scene, imp = build(_column(), comm=MPI.COMM_SELF)
+    for _ in range(30):
+        imp.step(scene.integrator.dt)
+    assert imp.stats["cutbacks"] == 0 and imp.stats["inertial_retries"] == 0
+    tally = imp.potential.yielding
+    assert tally["relaxed"] == len(imp.particles) * imp.stats["fixed_point"]
+    assert 0 < tally["yielding"] < tally["relaxed"]
+    (energy,) = imp.energies
+    assert energy.yielding == int(np.count_nonzero(energy.mu))  # the last expansion point's
 
 
 def test_sand_column_at_the_deck_step_converges_and_collapses():
