@@ -57,9 +57,9 @@ clean:
 TRAIN := $(PY) train/plasticitynet.py --quiet
 .PHONY: models
 models: $(STAMP)
-	$(TRAIN) --scene runs/sand2d.toml --material sand --out models/sand2d.pt
+	$(TRAIN) --scene runs/sand2d.toml --material sand --out models/sand2d.pt --hidden 16
 	$(TRAIN) --scene runs/sand2d.toml --material sand --out models/sand2d_tangent.pt --tangent 1.0
-	$(TRAIN) --scene runs/snow2d.toml --material snow --out models/snow2d.pt
+	$(TRAIN) --scene runs/snow2d.toml --material snow --out models/snow2d.pt --hidden 16
 	$(TRAIN) --scene runs/metal2d_stiff.toml --material metal --out models/metal2d.pt \
 		--hidden 64 --epochs 200 --patience 30
 	$(TRAIN) --scene runs/metal2d_stiff.toml --material metal --out models/metal2d_32.pt

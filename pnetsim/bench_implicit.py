@@ -30,8 +30,9 @@ E = 1e7, at Δt = 1e-3). The JSON record also has the peak resident set summed o
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
 plastic material's energy (``condensed``: von Mises materials get their exact one-step
-potential, others NN = ψ; ``random``: the production PlasticityNet architecture with random
-weights, for its cost; its F₀ loop says nothing about a trained one). ``--set KEY=VALUE``
+potential, others NN = ψ; ``random``: the architecture of the model the scene names (the
+default one where it names none) with random weights, for its cost; its F₀ loop says nothing
+about a trained one). ``--set KEY=VALUE``
 overrides an ``[integrator]`` key; ``--set mu_s=F`` sets μ_s = F·μ on every relaxed energy.
 """
 
@@ -125,6 +126,19 @@ def _overrides(pairs: list[str], config) -> dict:
     return out
 
 
+def random_like(model, config) -> Path:
+    """A random-weight network file for ``model`` with the architecture of the model file
+    ``config`` (an ``EnergyConfig``) names, or the default architecture where it names none."""
+    from pnetsim.nn import load_energy, random_energy
+
+    arch = load_energy(config.network, model).metadata["architecture"] if config.network else {}
+    return random_energy(
+        model,
+        Path(tempfile.mkdtemp()) / f"{model.name}.pt",
+        **{k: arch[k] for k in ("hidden", "layers", "activation") if k in arch},
+    )
+
+
 def _worker(
     case: str, steps: int | None, energy: str | None, sets: list[str], petsc_args: list[str]
 ) -> None:
@@ -163,10 +177,8 @@ def _worker(
             if energy == "condensed":  # von Mises's exact one-step potential; NN = ψ elsewhere
                 energies[name] = EnergyConfig(condensed=isinstance(model, VonMises))
                 continue
-            if energy == "random":  # the production architecture, random weights: cost only
-                from pnetsim.nn import random_energy
-
-                network = random_energy(model, Path(tempfile.mkdtemp()) / f"{name}.pt")
+            if energy == "random":  # the architecture the scene ships, random weights: cost only
+                network = random_like(model, scene.energies.get(name, EnergyConfig()))
             else:
                 network = None if energy == "elastic" else Path(energy)
             energies[name] = EnergyConfig(network=network)

@@ -8,6 +8,7 @@ from pnetsim.bench_implicit import (
     SCENES,
     _load,
     elastic_case,
+    random_like,
     split_worker_output,
 )
 
@@ -54,3 +55,21 @@ def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
     assert all(e.relaxed and e.network is None for e in integ.energies)
     integ.destroy()
     integ.grid.destroy()
+
+
+@pytest.mark.parametrize("case", ["snow2d", "metal2d_stiff"])
+def test_a_random_network_has_the_architecture_the_scene_ships(case):
+    """``--energy random``: the architecture of the model file the scene names (snow2d's 16×2),
+    the default where it names none (metal2d_stiff runs NN = ψ as written)."""
+    from pnetsim.config import EnergyConfig
+    from pnetsim.nn import load_energy
+    from pnetsim.nn.torchscript import DEFAULT_HIDDEN
+
+    path, dt, _, _, dx_factor = SCENES[case]
+    scene = _load(ROOT / path, dt, dx_factor)
+    (name,) = [n for n in scene.material_names if scene.materials[n].is_plastic]
+    model, config = scene.materials[name], scene.energies.get(name, EnergyConfig())
+    arch = load_energy(random_like(model, config), model).metadata["architecture"]
+    shipped = load_energy(config.network, model).metadata["architecture"] if config.network else {}
+    assert arch["hidden"] == shipped.get("hidden", DEFAULT_HIDDEN)
+    assert arch["hidden"] == {"snow2d": 16, "metal2d_stiff": DEFAULT_HIDDEN}[case]
