@@ -16,7 +16,7 @@ The network runs only on the particles whose F₀ the return mapping moves (Z(F�
 others G(F₀) = ∂ψ/∂F(F₀), so NN = ψ makes Ψ = ψ there: the exact energy of a particle that stays
 elastic, where a network would only approximate it, at a fraction of the cost. Which particles
 use which NN is fixed with F₀, so Ψ stays smooth during each minimization (bench/README.md:
-the network's cost scales with the yielding share, 8–56 % of the particles on the 2D decks).
+the network's cost scales with the yielding share, `yld`: 8–63 % of the particles on the 2D decks).
 
 μ_s acts where it is needed (``regularize = "plastic"``, the default): on particles whose
 F₀ the return mapping moves (Z(F₀) ≠ F₀). Elsewhere NN = ψ is the exact energy and μ_s would
