@@ -37,12 +37,9 @@ scene is von Mises.
 
 Our 2-core machine forces short windows (the defaults in ``DECK``); ``--end-time`` and
 ``--fine-end-time`` set them for a bigger machine (the scene files' ``[time] end`` is the full
-deck). A scene is added by a ``DECK`` entry; e.g. the stiff metal (no explicit ground truth at
-E = 1e10: ``truth_dt=None`` makes the explicit run at its CFL limit the reference)::
-
-    "metal2d_stiff": Entry("runs/metal2d_stiff.toml", {"metal": "models/metal2d.pt"},
-                           large_dt=1e-2, fine_dt=1e-3, truth_dt=None, end=0.1,
-                           fine_end=0.01, interval=0.01, fine_interval=0.001),
+deck). A scene is added by a ``DECK`` entry; ``metal2d_stiff`` (E = 1e10, where no
+explicit ground truth at 1e-5 exists: ``truth_dt=None`` makes the explicit run at its CFL
+limit the reference, 235 000 steps over its 0.1 s window) is one.
 
 ``--reuse`` keeps runs whose recorded specification is unchanged (re-measure, re-plot). A
 ratio of two runs' timings is marked ``†`` where they come from different invocations: a kept
@@ -120,6 +117,19 @@ DECK: dict[str, Entry] = {
         interval=0.002,
         fine_end=5e-4,
         fine_interval=5e-5,
+    ),
+    # E = 1e10: no Δt = 1e-5 ground truth (the explicit limit is 4.3e-7 s), so the explicit run
+    # at that limit is the reference (235 000 steps over 0.1 s); the short window at Δt = 1e-3.
+    "metal2d_stiff": Entry(
+        "runs/metal2d_stiff.toml",
+        {"metal": "models/metal2d.pt"},
+        large_dt=1e-2,
+        fine_dt=1e-3,
+        truth_dt=None,
+        end=0.1,
+        interval=0.01,
+        fine_end=0.01,
+        fine_interval=0.001,
     ),
     # 3D: the explicit run at its CFL limit is the reference (a 1e-5 s ground truth would take
     # hours here), no short window; frames also rendered in 3D (SCENE_RUN.png).

@@ -65,10 +65,20 @@ def test_plan(deck):
     assert by["implicit_elastic_1e-05"]["energy"] == {"sand": "elastic"}
     assert by["implicit_elastic_1e-05"]["end"] == entry.fine_end
     assert by["explicit_cfl"]["dt"] == 1e-4
-    stiff = deck.Entry("runs/metal2d_stiff.toml", {"metal": "models/metal2d.pt"}, truth_dt=None)
-    runs = deck.plan("stiff", stiff, ("elastic",), stable_dt=4e-7)
-    assert [r["run"] for r in runs][:2] == ["explicit_4e-07", "explicit_4e-07_fine"]
-    assert "explicit_cfl" not in [r["run"] for r in runs]
+    stiff = deck.DECK["metal2d_stiff"]  # no ground truth at 1e-5: explicit at its limit is it
+    runs = deck.plan("metal2d_stiff", stiff, ("trained", "elastic"), stable_dt=4.26e-7)
+    assert [r["run"] for r in runs] == [
+        "explicit_4e-07",
+        "explicit_4e-07_fine",
+        "implicit_trained_1e-03",
+        "implicit_trained_1e-02",
+        "implicit_elastic_1e-03",
+        "implicit_elastic_1e-02",
+    ]
+    by = {r["run"]: r for r in runs}
+    assert by["explicit_4e-07"]["dt"] == 4.26e-7 and by["explicit_4e-07"]["end"] == stiff.end
+    assert by["implicit_trained_1e-02"]["energy"]["metal"].endswith("models/metal2d.pt")
+    assert (ROOT / stiff.scene).exists() and (ROOT / stiff.models["metal"]).exists()
 
 
 def test_plan_3d_has_no_short_window(deck):
