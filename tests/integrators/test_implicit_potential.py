@@ -89,6 +89,34 @@ def test_gradient_is_the_derivative_of_the_objective(dim, material):
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_network_energys_gradient_is_the_derivative_of_the_objective(dim, tmp_path):
+    """A PlasticityNet (random weights) on each rank's yielding particles, ψ on the others."""
+    from mpi4py import MPI
+
+    from pnetsim.constitutive import parse_material
+    from pnetsim.nn import random_energy
+
+    path = random_energy(parse_material("m", SAND, dim), tmp_path / "random.pt")  # per rank
+    integ = _integrator(dim, dict(SAND, energy=str(path)))
+    (energy,) = integ.potential.energies
+    counts = integ.grid.comm.allreduce(np.array([energy.yielding, len(integ.particles)]), MPI.SUM)
+    assert_all_ranks(energy.network is not None and 0 < counts[0] < counts[1], f"{counts}")
+    pot = integ.potential
+    x = _random_vec(integ, 1, 0.1)
+    p = _random_vec(integ, 2, 1.0)
+    g = integ.system.create_vec()
+    pot.gradient(None, x, g)
+    h = 1e-6
+    fd = (pot.objective(None, _shifted(x, p, h)) - pot.objective(None, _shifted(x, p, -h))) / (
+        2 * h
+    )
+    exact = g.dot(p)
+    assert_all_ranks(abs(fd - exact) <= 1e-6 * abs(exact) + 1e-12, f"{fd} vs {exact}")
+    integ.destroy()
+
+
+@pytest.mark.mpi
 def test_one_energy_evaluation_serves_e_and_its_gradient_at_an_iterate():
     """SNES asks for E and ∇E at every iterate: the particles' Ψ and ∂Ψ/∂F are evaluated once
     per iterate and expansion point, and a new expansion point is seen."""
