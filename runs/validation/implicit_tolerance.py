@@ -10,7 +10,7 @@ run (Δx units; the tightest: the first criterion's smallest tolerance). Printed
 iterations per step, cutbacks, wall seconds, IoU mean / min / final
 against the ground truth, mean / max position difference to the tightest run. The ground
 truth is an explicit run of the same scene at its own Δt (``--reference DIR``; made here if
-DIR has none).
+DIR has none). ``--set KEY=VALUE`` adds another ``[integrator]`` key to every implicit run.
 
     .venv/bin/python runs/validation/implicit_tolerance.py --scene runs/sand2d.toml \\
         --reference out/tolerance/sand2d/explicit --end 0.3 --tolerances 1e-2,3e-3,1e-3
@@ -44,6 +44,14 @@ def _run(data: dict, path: Path, out: Path) -> tuple[float, dict]:
     return wall, stats
 
 
+def _toml_value(text: str):
+    """``text`` as a TOML value (``3e-3``, ``true``, ``"all"``), else as a bare string (``all``)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path, default=Path("runs/sand2d.toml"))
@@ -54,7 +62,15 @@ def main() -> None:
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
     ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "volume"')
     ap.add_argument("--energy", choices=("elastic", "condensed", "scene"), default="elastic")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="another [integrator] key for every implicit run (TOML value), e.g. regularize=all",
+    )
     args = ap.parse_args()
+    sets = {k: _toml_value(v) for k, _, v in (p.partition("=") for p in args.set)}
     import numpy as np
 
     from pnetsim.analysis.compare import compare_runs
@@ -73,7 +89,7 @@ def main() -> None:
     for criterion, tol in ((c, t) for c in criteria for t in tols):
         data = dict(base)
         data["integrator"] = {**base["integrator"], "type": "implicit", "dt": args.dt,
-                              "tolerance": tol, "criterion": criterion}  # fmt: skip
+                              "tolerance": tol, "criterion": criterion, **sets}  # fmt: skip
         if args.energy in ("elastic", "condensed"):  # condensed: von Mises materials only
             data["materials"] = {
                 m: {k: v for k, v in t.items() if k not in ("energy", "mu_s")}
@@ -82,13 +98,15 @@ def main() -> None:
             for t in data["materials"].values():
                 if args.energy == "condensed" and t.get("plasticity") == "von_mises":
                     t["energy"] = "condensed"
-        out = args.out / name / f"implicit_{criterion}_{tol:g}"
+        suffix = "".join(f"_{k}-{v}" for k, v in sets.items())
+        out = args.out / name / f"implicit_{criterion}_{tol:g}{suffix}"
         wall, stats = _run(data, args.scene, out)
         runs.append((criterion, tol, out, wall, stats))
     dx = base["domain"]["dx"]
     tight = runs[len(tols) - 1]
     print(
-        f"{name}: implicit dt = {args.dt:g} s to t = {args.end:g} s, energy {args.energy}; "
+        f"{name}: implicit dt = {args.dt:g} s to t = {args.end:g} s, energy {args.energy}"
+        f"{''.join(f', {k} = {v!r}' for k, v in sets.items())}; "
         f"IoU against {ref}; positions against {tight[0]} tolerance {tight[1]:g}"
     )
     print(f"{'criterion':>10}{'tolerance':>10}{'F0/step':>9}{'cut':>5}{'wall s':>9}"
