@@ -112,6 +112,11 @@ class ConstitutiveModel(abc.ABC):
     def is_plastic(self) -> bool:
         return False
 
+    def yield_strain(self) -> float | None:
+        """The elastic strain at first yield where a yield stress sets one (von Mises: σ_Y/E),
+        else None (elastic materials; sand and snow, whose yield depends on pressure)."""
+        return None
+
     @abc.abstractmethod
     def energy_density(self, F: np.ndarray) -> np.ndarray:
         """Elastic energy density ψ(F) per unit reference volume, shape ``(N,)``."""

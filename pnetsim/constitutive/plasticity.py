@@ -349,6 +349,9 @@ class VonMises(StVKHencky):
     def is_plastic(self) -> bool:
         return True
 
+    def yield_strain(self) -> float:
+        return self.yield_stress / self.E
+
     def _params(self) -> dict[str, object]:
         return super()._params() | {
             "yield_stress": self.yield_stress,
@@ -655,6 +658,9 @@ class LearnedVonMises(NeoHookean):
     @property
     def is_plastic(self) -> bool:
         return True
+
+    def yield_strain(self) -> float:
+        return self.yield_stress / self.E
 
     def _params(self) -> dict[str, object]:
         return super()._params() | {"yield_stress": self.yield_stress}

@@ -226,6 +226,8 @@ class ImplicitIntegrator(ParticleGridStages):
             "robust_solves": 0,
         }
         self._reported = dict(self.stats)
+        #: Materials whose yield strain the F₀ tolerance exceeded (``_check_tolerance``).
+        self.tolerance_warnings = 0
         self.contraction: list[float] = []
         #: F₀ iterations of each step solved since the last ``progress_info`` (a mean hides the
         #: impacts: snow2d's flight takes one per step, its impact 9–39).
@@ -381,6 +383,8 @@ class ImplicitIntegrator(ParticleGridStages):
         v_star = mom / sys.dof_mass + np.tile(dt * self.gravity, sys.n_local)
         scale = max(_global_max_abs(v_star, self.grid.comm), np.linalg.norm(self.gravity) * dt)
         self._vtol = self.settings.tolerance * max(scale, 1e-12)
+        if not self.tolerance_warnings:  # until it has warned: U grows as bodies speed up
+            self._check_tolerance(dt)
         self._weight = self._fill_fractions() if self.settings.criterion == "volume" else None
         self._sign = self._wall_sign[sys.owned_nodes].ravel()
         self._wall_held = self._wall_fixed[sys.owned_nodes].ravel()
@@ -391,6 +395,31 @@ class ImplicitIntegrator(ParticleGridStages):
             x += dt * self._previous_acceleration()
         x[self._held] = 0.0
         return v_star
+
+    def _check_tolerance(self, dt: float) -> None:
+        """Warn on rank 0 (once a run) where the velocity tolerance lets a step's strain err by
+        more than a material's yield strain ε_y = σ_Y/E: a nodal velocity error of vtol across
+        one cell is a strain error of vtol Δt / Δx per step, which the return mapping turns
+        into plastic flow (or, volumetric, stored energy) that is the solver's, not the
+        material's. runs/experiments/README.md (metal2d_stiff): at E = 1e10 the implicit runs
+        sank or bounced where the explicit one stopped. vtol is global: no communication."""
+        strain = self._vtol * dt / self.grid.dx
+        for model in self.models:
+            yield_strain = model.yield_strain()
+            if yield_strain is None or strain <= yield_strain:
+                continue
+            self.tolerance_warnings += 1
+            if self.grid.comm.rank == 0:
+                print(
+                    f"pnetsim: WARNING: step {self.step_index + 1}: the F0 tolerance "
+                    f"({self.settings.tolerance:g} x {self._vtol / self.settings.tolerance:.3g}"
+                    f" m/s) allows a strain error of {strain:.2g} per step, "
+                    f"{strain / yield_strain:.3g} times material {model.name!r}'s yield strain "
+                    f"sigma_Y/E = {yield_strain:.2g}: its plastic flow would be the solver's "
+                    f"error; tighten [integrator] tolerance or dt",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     def _previous_acceleration(self) -> np.ndarray:
         """ā_i = Σ_q w_iq m_q a_q / m_i per active DOF, a_q = ``particles.accel`` (the

@@ -841,6 +841,36 @@ def test_a_body_resting_on_a_separating_floor_stays_and_one_moving_away_leaves()
     imp.destroy()
 
 
+@pytest.mark.parametrize("E,warns", [(1e10, True), (1e7, False)])
+def test_a_tolerance_looser_than_the_yield_strain_is_a_warning(E, warns, capfd):
+    """A falling von Mises block at 2 m/s, Δt = 1e-3, Δx = 1/32, tolerance 1e-2: a velocity
+    error of 2 cm/s is a strain error of 6.4e-4 per step, 80x σ_Y/E at E = 1e10 (a warning,
+    once), a tenth of it at E = 1e7 (none). A sand column never warns (no yield strain)."""
+    metal = {"elasticity": "stvk_hencky", "plasticity": "von_mises", "E": E, "nu": 0.3,
+             "rho": 1000.0, "yield_stress": 8e4}  # fmt: skip
+    data = scene_dict(
+        2,
+        materials={"metal": metal},
+        bodies=[_box(2, [0.4, 0.3], [0.6, 0.5]) | {"material": "metal", "velocity": [0.0, -2.0]}],
+        integrator={"dt": 1e-3, "type": "implicit", "tolerance": 1e-2},
+    )
+    scene, imp = build(data, comm=MPI.COMM_SELF)
+    (model,) = imp.models
+    assert model.yield_strain() == pytest.approx(8e4 / E)
+    for _ in range(2):
+        imp.step(scene.integrator.dt)
+    err = capfd.readouterr().err
+    assert imp.tolerance_warnings == int(warns)
+    assert err.count("WARNING") == int(warns)
+    if warns:
+        assert "material 'metal'" in err and "yield strain" in err and "step 1" in err
+    imp.destroy()
+    scene, sand = build(_column(), comm=MPI.COMM_SELF)
+    sand.step(scene.integrator.dt)
+    assert sand.tolerance_warnings == 0 and sand.models[0].yield_strain() is None
+    sand.destroy()
+
+
 def test_a_missing_model_file_is_refused_before_any_output(tmp_path):
     data = _column()
     data["materials"]["m"] = dict(SAND, energy="no_such_model.pt")
