@@ -101,6 +101,11 @@ MATRIX_FREE_PCS = ("jacobi", "none")
 #: preconditioned norm: metal2d_stiff's F₀ loop took 12.0 iterations per step on the natural
 #: one against 7.2.
 MATRIX_FREE_NORM = PETSc.KSP.NormType.NATURAL
+#: SNES types whose step a trust region truncates: the velocity criterion (the Newton step's
+#: size) would take a step cut short by the radius for a converged one. Measured: the stiff
+#: metal's condensed energy under ``-snes_type newtontr`` "converged" in one iteration per step
+#: while the ball fell through the bar (runs/experiments/README.md, "metal2d_stiff"). Refused.
+TRUST_REGION_TYPES = ("newtontr", "newtontrdc")
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -268,6 +273,13 @@ class ImplicitIntegrator(ParticleGridStages):
                 f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves out: "
                 f"use -pc_type "
                 f"{' or '.join(MATRIX_FREE_PCS)}, or add -{MATRIX_FREE_OPTION} false",
+            )
+        if snes.getType() in TRUST_REGION_TYPES:
+            raise SceneError(
+                "-snes_type",
+                f"{snes.getType()} truncates Newton steps to its trust region, and pnetsim's "
+                f"convergence test measures the step (a step cut short would pass for a "
+                f"converged one); use newtonls (the default, with the energy line search) or qn",
             )
         snes.setConvergenceTest(self._converged)
         hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")

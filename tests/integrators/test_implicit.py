@@ -348,6 +348,19 @@ def test_a_preconditioner_that_needs_the_matrix_is_refused_matrix_free():
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
+@pytest.mark.parametrize("snes_type", ["newtontr", "newtontrdc"])
+def test_a_trust_region_snes_is_refused_before_any_output(snes_type, tmp_path):
+    """Its steps are cut to the trust radius, and the velocity criterion measures the step: a
+    truncated step would pass for a converged one (the stiff metal fell through its bar)."""
+    with petsc_options(snes_type=snes_type):
+        with pytest.raises(SceneError, match=rf"-snes_type.*{snes_type} truncates Newton steps"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        out = tmp_path / "run"
+        with pytest.raises(SceneError, match="-snes_type"):
+            Simulation(scene_from_dict(_drop(dt=5e-3)), out, comm=MPI.COMM_SELF)
+        assert not out.exists()
+
+
 def test_a_petsc_error_in_the_solve_stops_naming_the_step():
     from petsc4py import PETSc
 
