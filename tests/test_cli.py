@@ -117,6 +117,49 @@ def test_unused_petsc_option_is_reported(tmp_path):
     assert "snes_rtoll" in res.stdout + res.stderr
 
 
+TINY_IMPLICIT = """
+title = "a stiff block, implicit: assembled, GAMG (its hierarchy here has no smoothed levels)"
+[domain]
+size = [1.0, 1.0]
+dx = 0.03125
+[boundary]
+default = "slip"
+[particles]
+per_cell = 4
+[materials.m]
+elasticity = "stvk_hencky"
+E = 1.0e10
+nu = 0.3
+rho = 1000.0
+[[bodies]]
+shape = "box"
+material = "m"
+lower = [0.4, 0.3]
+upper = [0.6, 0.5]
+[integrator]
+type = "implicit"
+dt = 1.0e-3
+[time]
+end = 0.002
+[output]
+interval = 0.001
+"""
+
+
+def test_pnetsims_own_solver_defaults_are_never_reported_unused(tmp_path):
+    """The user's typo is reported; the GAMG smoother defaults pnetsim pushes are not, even
+    where the hierarchy has no smoother to read them (E = 1e10 here)."""
+    scene = tmp_path / "tiny.toml"
+    scene.write_text(TINY_IMPLICIT)
+    res = pnetsim(
+        "run", str(scene), "--out", str(tmp_path / "r"), "--quiet", "-snes_rtoll", "1e-3"
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    out = res.stdout + res.stderr
+    assert "snes_rtoll" in out
+    assert "mg_levels" not in out and "pc_gamg_agg_nsmooths" not in out, out
+
+
 def test_bench_quick_prints_a_row_per_case_with_a_speedup():
     res = pnetsim("bench", "explicit", "--quick", "--cases", "2d-sand,3d-metal")
     assert res.returncode == 0, res.stderr

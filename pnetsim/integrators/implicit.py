@@ -128,13 +128,16 @@ def _default_options(prefix: str, values: dict[str, str]) -> None:
 
     They stay there: GAMG reads its level smoothers' options at PCSetUp, not at
     setFromOptions. Only pushed when the solver is GAMG, so ``-pc_type lu`` leaves no unused
-    option behind."""
+    option behind; and marked as read (a query does that), so that a hierarchy of one level,
+    which has no smoothers to read them, does not make PETSc list pnetsim's own defaults as
+    unused options at exit."""
     opts = PETSc.Options()
     if opts.getString(prefix + "pc_type", "gamg") != "gamg":
         return
     for key, value in values.items():
         if not opts.hasName(prefix + key):
             opts.setValue(prefix + key, value)
+            opts.getString(prefix + key)
 
 
 def _global_max_abs(a: np.ndarray, comm: MPI.Comm) -> float:
