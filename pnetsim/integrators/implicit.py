@@ -429,9 +429,9 @@ class ImplicitIntegrator(ParticleGridStages):
                     f"pnetsim: WARNING: step {self.step_index + 1}: the F0 tolerance "
                     f"({self.settings.tolerance:g} x {self._vtol / self.settings.tolerance:.3g}"
                     f" m/s) allows a strain error of {strain:.2g} per step, "
-                    f"{strain / yield_strain:.3g} times material {model.name!r}'s yield strain "
-                    f"sigma_Y/E = {yield_strain:.2g}: its plastic flow would be the solver's "
-                    f"error; tighten [integrator] tolerance or dt",
+                    f"{strain / yield_strain:.3g} times the yield strain sigma_Y/E = "
+                    f"{yield_strain:.2g} of material {model.name!r}: its plastic flow would be "
+                    f"the solver's error; tighten [integrator] tolerance or dt",
                     file=sys.stderr,
                     flush=True,
                 )
