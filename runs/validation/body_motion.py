@@ -17,21 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
-from pnetsim.io.particle_file import list_frames, read_frame
+from pnetsim.analysis.runfile import Run
 
 
-def motion(run: Path, material: str) -> list[tuple[float, np.ndarray, float, float]]:
+def motion(path: Path, material: str) -> list[tuple[float, np.ndarray, float, float]]:
     """(time, mean velocity, min and max of the last coordinate) per frame of ``material``."""
-    import h5py
-
-    with h5py.File(run / "particles.h5", "r") as f:
-        names = [str(n) for n in np.atleast_1d(f.attrs["materials"])]
+    run = Run.open(path)
+    names = [str(n) for n in np.atleast_1d(run.attrs["materials"])]
     if material not in names:
-        raise SystemExit(f"{run}: no material {material!r}; materials are {', '.join(names)}")
+        raise SystemExit(f"{path}: no material {material!r}; materials are {', '.join(names)}")
     index = names.index(material)
     rows = []
-    for frame, _, _ in list_frames(run / "particles.h5"):
-        data = read_frame(run / "particles.h5", frame)
+    for frame, _, _ in run.frames:
+        data = run.frame(frame, fields=("x", "v", "material"))
         mine = data["material"] == index
         height = data["x"][mine, -1]
         rows.append((data["time"], data["v"][mine].mean(axis=0), height.min(), height.max()))
