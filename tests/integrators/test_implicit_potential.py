@@ -69,11 +69,8 @@ def _shifted(x: PETSc.Vec, p: PETSc.Vec, h: float) -> PETSc.Vec:
     return y
 
 
-@pytest.mark.mpi
-@pytest.mark.parametrize("dim", [2, 3])
-@ELASTIC_AND_RELAXED
-def test_gradient_is_the_derivative_of_the_objective(dim, material):
-    integ = _integrator(dim, material)
+def _assert_gradient_is_the_derivative_of_the_objective(integ) -> None:
+    """∇E · p against the central difference of E along a random p, at a random x."""
     pot = integ.potential
     x = _random_vec(integ, 1, 0.1)
     p = _random_vec(integ, 2, 1.0)
@@ -85,6 +82,14 @@ def test_gradient_is_the_derivative_of_the_objective(dim, material):
     )
     exact = g.dot(p)
     assert_all_ranks(abs(fd - exact) <= 1e-6 * abs(exact) + 1e-12, f"{fd} vs {exact}")
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("dim", [2, 3])
+@ELASTIC_AND_RELAXED
+def test_gradient_is_the_derivative_of_the_objective(dim, material):
+    integ = _integrator(dim, material)
+    _assert_gradient_is_the_derivative_of_the_objective(integ)
     integ.destroy()
 
 
@@ -102,17 +107,7 @@ def test_a_network_energys_gradient_is_the_derivative_of_the_objective(dim, tmp_
     (energy,) = integ.potential.energies
     counts = integ.grid.comm.allreduce(np.array([energy.yielding, len(integ.particles)]), MPI.SUM)
     assert_all_ranks(energy.network is not None and 0 < counts[0] < counts[1], f"{counts}")
-    pot = integ.potential
-    x = _random_vec(integ, 1, 0.1)
-    p = _random_vec(integ, 2, 1.0)
-    g = integ.system.create_vec()
-    pot.gradient(None, x, g)
-    h = 1e-6
-    fd = (pot.objective(None, _shifted(x, p, h)) - pot.objective(None, _shifted(x, p, -h))) / (
-        2 * h
-    )
-    exact = g.dot(p)
-    assert_all_ranks(abs(fd - exact) <= 1e-6 * abs(exact) + 1e-12, f"{fd} vs {exact}")
+    _assert_gradient_is_the_derivative_of_the_objective(integ)
     integ.destroy()
 
 
