@@ -8,8 +8,9 @@ kernel is compiled), it times each callback and stage an implicit step is made o
 last step's state, median of ``--repeat`` calls, in ms: the particles' F(v) gather, an
 expansion point (return mapping, ψ and its stress at F₀), the energy evaluation of an iterate,
 the Newton matrix's per-particle part (projected ∂²ψ/∂F² + μ_s) and the whole Jacobian
-callback, ∇E, the predictor and its two P2Gs (fill fractions, previous acceleration), and the
-active system's renumbering. `pnetsim bench implicit` counts how often a step calls each
+callback, ∇E, the momentum P2G (which also splats the nodal volume and the previous
+acceleration's momentum), the predictor with its fill fractions and previous acceleration, and
+the active system's renumbering. `pnetsim bench implicit` counts how often a step calls each
 (``fp/st``, ``nt/fp``, ``ksp/nt``, ``obj/nt``); `-log_view` shows the stages together.
 """
 
@@ -89,9 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         "energy evaluation of an iterate": fresh_evaluation,
         "∇E (evaluation kept)": lambda: pot.gradient(None, X, G),
         "Jacobian callback": hessian_callback,
+        "momentum P2G (+ volume, previous accel.)": integ._momentum_p2g,
         "predictor": lambda: integ._predict(dt, "previous"),
-        "  fill fractions (P2G)": integ._fill_fractions,
-        "  previous acceleration (P2G)": integ._previous_acceleration,
+        "  fill fractions": integ._fill_fractions,
+        "  previous acceleration": integ._previous_acceleration,
         "  active-system renumbering": lambda: integ.system.update(integ._mass),
     }
     op = "matrix-free" if integ.matrix_free else "assembled"

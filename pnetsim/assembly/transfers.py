@@ -6,12 +6,17 @@ P2G (fused with the explicit internal force, docs/method.md §2):
     p_i   = Σ_q w_iq m_q (v_q + C_q (x_i − x_q))  −  s Σ_q V⁰_q τ_q ∇w_iq
 
 with ``s = Δt`` for the explicit step (so ``p_i = m_i v_i^n + Δt f_i``) and ``s = 0`` for a pure
-momentum transfer.
+momentum transfer; the implicit predictor's nodal volume Σ_q w_iq V⁰_q and previous-acceleration
+momentum Σ_q w_iq m_q a_q come out of the same pass where asked for.
 
 G2P:
 
     v_q = Σ_i w_iq v_i,   C_q = (4/Δx²) Σ_i w_iq v_i (x_i − x_q)ᵀ,
-    F_q ← (I + Δt Σ_i v_i ⊗ ∇w_iq) F_q,   x_q ← x_q + Δt v_q.
+    F_q ← (I + Δt Σ_i v_i ⊗ ∇w_iq) F_q,   x_q ← x_q + Δt v_q,
+
+and, where asked for, a second grid field at the particles (the implicit step's acceleration).
+Optional outputs are ``None`` arguments, which numba prunes at compile time: the explicit
+step's kernels do not pay for them.
 
 Grid arrays are ghosted local blocks in C order ``[(z,) y, x, c]`` starting at global node
 ``origin`` (x, y[, z]). Every particle's stencil must lie inside the block: the caller keeps
@@ -27,7 +32,9 @@ from pnetsim.assembly.bspline import axis_weights
 
 
 @nb.njit(cache=True)
-def _p2g_2d(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p):
+def _p2g_2d(
+    x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p, grid_vol, accel, grid_a
+):
     dx = 1.0 / inv_dx
     wx = np.empty(3)
     wy = np.empty(3)
@@ -54,10 +61,17 @@ def _p2g_2d(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid
                 grid_m[oy + j, ox + i] += mw
                 grid_p[oy + j, ox + i, 0] += mw * (v0 + c00 * xi + c01 * yj) - (t00 * gx + t01 * gy)
                 grid_p[oy + j, ox + i, 1] += mw * (v1 + c10 * xi + c11 * yj) - (t10 * gx + t11 * gy)
+                if grid_vol is not None:  # pruned at compile time when None
+                    grid_vol[oy + j, ox + i] += vol0[q] * w
+                if grid_a is not None:
+                    grid_a[oy + j, ox + i, 0] += w * (m * accel[q, 0])
+                    grid_a[oy + j, ox + i, 1] += w * (m * accel[q, 1])
 
 
 @nb.njit(cache=True)
-def _p2g_3d(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p):
+def _p2g_3d(
+    x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p, grid_vol, accel, grid_a
+):
     dx = 1.0 / inv_dx
     wx = np.empty(3)
     wy = np.empty(3)
@@ -89,6 +103,11 @@ def _p2g_3d(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid
                     grad[2] = wx[i] * wy[j] * dwz[k]
                     mw = m * w
                     grid_m[oz + k, oy + j, ox + i] += mw
+                    if grid_vol is not None:  # pruned at compile time when None
+                        grid_vol[oz + k, oy + j, ox + i] += vol0[q] * w
+                    if grid_a is not None:
+                        for a in range(3):
+                            grid_a[oz + k, oy + j, ox + i, a] += w * (m * accel[q, a])
                     for a in range(3):
                         acc = v[q, a]
                         f = 0.0
@@ -99,7 +118,7 @@ def _p2g_3d(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid
 
 
 @nb.njit(cache=True)
-def _g2p_2d(grid_v, inv_dx, origin, dt, x, v, C, F):
+def _g2p_2d(grid_v, inv_dx, origin, dt, x, v, C, F, grid_a, accel):
     dx = 1.0 / inv_dx
     wx = np.empty(3)
     wy = np.empty(3)
@@ -114,6 +133,7 @@ def _g2p_2d(grid_v, inv_dx, origin, dt, x, v, C, F):
         v0 = v1 = 0.0
         b00 = b01 = b10 = b11 = 0.0
         g00 = g01 = g10 = g11 = 0.0
+        e0 = e1 = 0.0
         for j in range(3):
             yj = (j - ry) * dx
             for i in range(3):
@@ -133,6 +153,12 @@ def _g2p_2d(grid_v, inv_dx, origin, dt, x, v, C, F):
                 g01 += u0 * gy
                 g10 += u1 * gx
                 g11 += u1 * gy
+                if grid_a is not None:  # pruned at compile time when None
+                    e0 += w * grid_a[oy + j, ox + i, 0]
+                    e1 += w * grid_a[oy + j, ox + i, 1]
+        if grid_a is not None:
+            accel[q, 0] = e0
+            accel[q, 1] = e1
         v[q, 0] = v0
         v[q, 1] = v1
         C[q, 0, 0] = apic * b00
@@ -153,7 +179,7 @@ def _g2p_2d(grid_v, inv_dx, origin, dt, x, v, C, F):
 
 
 @nb.njit(cache=True)
-def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
+def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F, grid_a, accel):
     dx = 1.0 / inv_dx
     wx = np.empty(3)
     wy = np.empty(3)
@@ -178,6 +204,8 @@ def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
         vq[:] = 0.0
         B[:, :] = 0.0
         G[:, :] = 0.0
+        if grid_a is not None:  # pruned at compile time when None
+            accel[q, :] = 0.0
         for k in range(3):
             dpos[2] = (k - rz) * dx
             for j in range(3):
@@ -192,6 +220,8 @@ def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
                     for a in range(3):
                         u = grid_v[oz + k, oy + j, ox + i, a]
                         vq[a] += w * u
+                        if grid_a is not None:
+                            accel[q, a] += w * grid_a[oz + k, oy + j, ox + i, a]
                         for b in range(3):
                             B[a, b] += w * u * dpos[b]
                             G[a, b] += u * grad[b]
@@ -209,69 +239,6 @@ def _g2p_3d(grid_v, inv_dx, origin, dt, x, v, C, F):
                 F[q, a, b] = acc
 
 
-@nb.njit(cache=True)
-def _weighted_2d(x, values, grid_s, inv_dx, origin, to_grid):
-    """to_grid: grid_s[i] += Σ_q w_iq values_q; else values_q = Σ_i w_iq grid_s[i]."""
-    wx, wy, dwx, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    k = values.shape[1]
-    for q in range(x.shape[0]):
-        ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
-        oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
-        if not to_grid:
-            values[q, :] = 0.0
-        for j in range(3):
-            for i in range(3):
-                w = wx[i] * wy[j]
-                for c in range(k):
-                    if to_grid:
-                        grid_s[oy + j, ox + i, c] += w * values[q, c]
-                    else:
-                        values[q, c] += w * grid_s[oy + j, ox + i, c]
-
-
-@nb.njit(cache=True)
-def _weighted_3d(x, values, grid_s, inv_dx, origin, to_grid):
-    """``_weighted_2d`` in 3D."""
-    wx, wy, wz = np.empty(3), np.empty(3), np.empty(3)
-    dwx, dwy, dwz = np.empty(3), np.empty(3), np.empty(3)
-    k = values.shape[1]
-    for q in range(x.shape[0]):
-        ox = axis_weights(x[q, 0], inv_dx, wx, dwx)[0] - origin[0]
-        oy = axis_weights(x[q, 1], inv_dx, wy, dwy)[0] - origin[1]
-        oz = axis_weights(x[q, 2], inv_dx, wz, dwz)[0] - origin[2]
-        if not to_grid:
-            values[q, :] = 0.0
-        for kk in range(3):
-            for j in range(3):
-                wyz = wy[j] * wz[kk]
-                for i in range(3):
-                    w = wx[i] * wyz
-                    for c in range(k):
-                        if to_grid:
-                            grid_s[oz + kk, oy + j, ox + i, c] += w * values[q, c]
-                        else:
-                            values[q, c] += w * grid_s[oz + kk, oy + j, ox + i, c]
-
-
-def p2g_values(
-    x: np.ndarray, values: np.ndarray, inv_dx: float, origin: np.ndarray, grid_s: np.ndarray
-) -> None:
-    """grid_s[i] += Σ_q w_iq values_q: the B-spline splat of any per-particle quantity, e.g.
-    the nodal volume Σ_q w_iq V⁰_q (``values`` ``(N,)``, ``grid_s`` one value per node) or a
-    momentum Σ_q w_iq m_q u_q (``(N, k)``, ``grid_s`` ``[(z,) y, x, k]``)."""
-    if values.ndim == 1:
-        values, grid_s = values[:, None], grid_s[..., None]
-    (_weighted_2d if x.shape[1] == 2 else _weighted_3d)(x, values, grid_s, inv_dx, origin, True)
-
-
-def interpolate(
-    grid_v: np.ndarray, inv_dx: float, origin: np.ndarray, x: np.ndarray, out: np.ndarray
-) -> None:
-    """out_q = Σ_i w_iq grid_v_i (``grid_v`` ``[(z,) y, x, k]``, ``out`` ``(N, k)``): a grid
-    field at the particles, with the weights of G2P and nothing else."""
-    (_weighted_2d if x.shape[1] == 2 else _weighted_3d)(x, out, grid_v, inv_dx, origin, False)
-
-
 def p2g(
     x: np.ndarray,
     v: np.ndarray,
@@ -284,10 +251,21 @@ def p2g(
     origin: np.ndarray,
     grid_m: np.ndarray,
     grid_p: np.ndarray,
+    grid_vol: np.ndarray | None = None,
+    accel: np.ndarray | None = None,
+    grid_a: np.ndarray | None = None,
 ) -> None:
-    """Accumulate mass and (momentum − ``stress_scale`` · stress divergence) into the grid."""
+    """Accumulate mass and (momentum − ``stress_scale`` · stress divergence) into the grid;
+    in the same pass, where given, the nodal volume Σ_q w_iq V⁰_q into ``grid_vol`` and the
+    momentum of a per-particle acceleration Σ_q w_iq m_q a_q (``accel``) into ``grid_a``
+    (the implicit predictor's: one pass instead of three)."""
     kernel = _p2g_2d if x.shape[1] == 2 else _p2g_3d
-    kernel(x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p)
+    if (accel is None) != (grid_a is None):
+        raise ValueError("p2g: accel and grid_a go together")
+    kernel(
+        x, v, C, mass, vol0, tau, stress_scale, inv_dx, origin, grid_m, grid_p, grid_vol, accel,
+        grid_a,
+    )  # fmt: skip
 
 
 def g2p(
@@ -299,7 +277,13 @@ def g2p(
     v: np.ndarray,
     C: np.ndarray,
     F: np.ndarray,
+    grid_a: np.ndarray | None = None,
+    accel: np.ndarray | None = None,
 ) -> None:
-    """Gather v, C; update F and x in place (docs/method.md §1 steps 3–4, before return map)."""
+    """Gather v, C; update F and x in place (docs/method.md §1 steps 3–4, before return map);
+    in the same pass, where given, a second grid field at the particles' (old) positions,
+    accel_q = Σ_i w_iq grid_a_i (the implicit step's solved acceleration)."""
     kernel = _g2p_2d if x.shape[1] == 2 else _g2p_3d
-    kernel(grid_v, inv_dx, origin, dt, x, v, C, F)
+    if (grid_a is None) != (accel is None):
+        raise ValueError("g2p: grid_a and accel go together")
+    kernel(grid_v, inv_dx, origin, dt, x, v, C, F, grid_a, accel)

@@ -90,12 +90,24 @@ class ParticleGridStages:
         self._sort_by_material()
 
     # ------------------------------------------------------------------------------ stages
-    def _transfer(self, stress_scale: float) -> None:
+    def _transfer(
+        self,
+        stress_scale: float,
+        volume: tuple[PETSc.Vec, PETSc.Vec] | None = None,
+        accel: tuple[np.ndarray, PETSc.Vec, PETSc.Vec] | None = None,
+    ) -> None:
         """P2G: nodal mass and momentum (minus ``stress_scale`` · stress divergence), summed
-        over ranks into the owned nodes. Collective."""
+        over ranks into the owned nodes; in the same pass, where given, the nodal volume into
+        ``volume`` = (scalar local, scalar global vector) and the momentum Σ_q w_iq m_q a_q of a
+        per-particle acceleration into ``accel`` = (a, local, global vector). Collective."""
         p, grid = self.particles, self.grid
-        self._mass_local.zeroEntries()
-        self._mom_local.zeroEntries()
+        local = [self._mass_local, self._mom_local]
+        if volume is not None:
+            local.append(volume[0])
+        if accel is not None:
+            local.append(accel[1])
+        for vec in local:
+            vec.zeroEntries()
         p2g(
             p.x,
             p.v,
@@ -108,14 +120,26 @@ class ParticleGridStages:
             self._ghost_origin,
             grid.local_view(self._mass_local, 1),
             grid.local_view(self._mom_local),
+            None if volume is None else grid.local_view(volume[0], 1),
+            None if accel is None else accel[0],
+            None if accel is None else grid.local_view(accel[1]),
         )
-        self._mass.zeroEntries()
-        self._mom.zeroEntries()
-        grid.scalar_da.localToGlobal(self._mass_local, self._mass, addv=PETSc.InsertMode.ADD)
-        grid.da.localToGlobal(self._mom_local, self._mom, addv=PETSc.InsertMode.ADD)
+        pairs = [
+            (grid.scalar_da, self._mass_local, self._mass),
+            (grid.da, self._mom_local, self._mom),
+        ]
+        if volume is not None:
+            pairs.append((grid.scalar_da, *volume))
+        if accel is not None:
+            pairs.append((grid.da, *accel[1:]))
+        for da, loc, glob in pairs:
+            glob.zeroEntries()
+            da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD)
 
-    def _g2p(self, dt: float) -> None:
-        """G2P from the grid velocities left in ``self._mom``: v, C, F ← (I + Δt ∇v) F, x."""
+    def _g2p(self, dt: float, accel: PETSc.Vec | None = None) -> None:
+        """G2P from the grid velocities left in ``self._mom``: v, C, F ← (I + Δt ∇v) F, x; and,
+        where ``accel`` (a local vector) is given, ``particles.accel`` ← Σ_i w_iq accel_i at
+        the old positions, in the same pass."""
         p, grid = self.particles, self.grid
         grid.da.globalToLocal(self._mom, self._vel_local, addv=PETSc.InsertMode.INSERT)
         g2p(
@@ -127,6 +151,8 @@ class ParticleGridStages:
             p.v,
             p.C,
             p.F,
+            None if accel is None else grid.local_view(accel),
+            None if accel is None else p.accel,
         )
 
     def _return_map(self) -> None:

@@ -52,7 +52,6 @@ from petsc4py import PETSc
 from pnetsim import log
 from pnetsim.assembly.operator import HessianOperator
 from pnetsim.assembly.system import ActiveSystem
-from pnetsim.assembly.transfers import interpolate, p2g_values
 from pnetsim.boundary import Walls
 from pnetsim.config import EnergyConfig, InitialGuess, IntegratorConfig, Scene
 from pnetsim.constitutive.model import ConstitutiveModel
@@ -208,9 +207,13 @@ class ImplicitIntegrator(ParticleGridStages):
         )
         self.relaxed = any(e.relaxed for e in self.energies)
         self._anderson = Anderson(self.settings.anderson_depth, grid.comm)
+        # the P2G's nodal volume and previous-acceleration momentum (``_momentum_p2g``), and
+        # the solved acceleration on the grid (``_record_acceleration``)
         self._vol, self._vol_local = grid.create_global(scalar=True), grid.create_local(scalar=True)
+        self._acc_mom, self._acc_mom_local = grid.create_global(), grid.create_local()
         self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
+        self._accel_recorded = False  # whether _solve left an acceleration for G2P
         self.matrix_free = PETSc.Options().getBool(
             MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL[grid.dim]
         )
@@ -436,41 +439,39 @@ class ImplicitIntegrator(ParticleGridStages):
                     flush=True,
                 )
 
+    def _momentum_p2g(self) -> None:
+        """P2G of mass and momentum (no stress) and, in the same pass, what ``_predict`` reads:
+        the nodal volume Σ_q w_iq V⁰_q (``criterion = "volume"``) and the momentum
+        Σ_q w_iq m_q a_q of the particles' previous accelerations (``initial_guess =
+        "previous"``). Collective."""
+        volume = (self._vol_local, self._vol) if self.settings.criterion == "volume" else None
+        accel = None
+        if self.settings.initial_guess == "previous":
+            accel = (self.particles.accel, self._acc_mom_local, self._acc_mom)
+        self._transfer(stress_scale=0.0, volume=volume, accel=accel)
+
     def _previous_acceleration(self) -> np.ndarray:
         """ā_i = Σ_q w_iq m_q a_q / m_i per active DOF, a_q = ``particles.accel`` (the
         acceleration each particle took from internal and wall forces in its last implicit
-        step). Collective."""
-        p, grid, sys = self.particles, self.grid, self.system
-        self._acc_local.zeroEntries()
-        p2g_values(
-            p.x, p.mass[:, None] * p.accel, grid.inv_dx, self._ghost_origin,
-            grid.local_view(self._acc_local),
-        )  # fmt: skip
-        self._acc.zeroEntries()
-        grid.da.localToGlobal(self._acc_local, self._acc, addv=PETSc.InsertMode.ADD)
-        momentum = np.empty(sys.n_local * grid.dim)
-        sys.from_grid(self._acc, momentum)
+        step), from the last ``_momentum_p2g``."""
+        sys = self.system
+        momentum = np.empty(sys.n_local * self.grid.dim)
+        sys.from_grid(self._acc_mom, momentum)
         return momentum / sys.dof_mass
 
     def _record_acceleration(self, v: np.ndarray, v_star: np.ndarray, dt: float) -> None:
-        """``particles.accel`` ← Σ_i w_iq (v_i − v*_i) / Δt over the active DOFs (zero on
-        light and empty nodes, which keep v*): the next step's ā. Collective."""
-        grid = self.grid
+        """Put (v_i − v*_i) / Δt on the grid's active DOFs (zero on light and empty nodes, which
+        keep v*), for G2P to leave Σ_i w_iq (v_i − v*_i) / Δt in ``particles.accel``: the
+        next step's ā. Collective."""
         self.system.to_grid((v - v_star) / dt, self._acc)
-        grid.da.globalToLocal(self._acc, self._acc_local)
-        p = self.particles
-        interpolate(grid.local_view(self._acc_local), grid.inv_dx, self._ghost_origin, p.x, p.accel)
+        self.grid.da.globalToLocal(self._acc, self._acc_local)
+        self._accel_recorded = True
 
     def _fill_fractions(self) -> np.ndarray:
         """φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) per active DOF: the share of node i's cell that
-        material fills (partition of unity: 1 inside a body at its reference volume). Collective."""
-        p, grid = self.particles, self.grid
-        self._vol_local.zeroEntries()
-        p2g_values(
-            p.x, p.vol0, grid.inv_dx, self._ghost_origin, grid.local_view(self._vol_local, 1)
-        )
-        self._vol.zeroEntries()
-        grid.scalar_da.localToGlobal(self._vol_local, self._vol, addv=PETSc.InsertMode.ADD)
+        material fills (partition of unity: 1 inside a body at its reference volume), from the
+        nodal volume of the last ``_momentum_p2g``."""
+        grid = self.grid
         volume = self._vol.getArray(readonly=True)[self.system.owned_nodes]
         return np.repeat(np.minimum(volume / grid.dx**grid.dim, 1.0), grid.dim)
 
@@ -540,6 +541,7 @@ class ImplicitIntegrator(ParticleGridStages):
 
         Each F₀ iteration is one full SNES solve (``nesting = "solve"``) or one Newton step
         (``"newton"``); its result Φ(v_j) is mixed with earlier ones (``anderson_depth``)."""
+        self._accel_recorded = False
         v_star = self._predict(dt, guess)
         self.potential.begin(
             self.particles, self._material_groups(), dt, v_star, self._held, self._v_light
@@ -605,7 +607,7 @@ class ImplicitIntegrator(ParticleGridStages):
         when it started from the previous acceleration (an impact reverses it), then as two
         steps of Δt/2 from v*, nested up to ``max_cutbacks``."""
         with log.stage(log.P2G):
-            self._transfer(stress_scale=0.0)
+            self._momentum_p2g()
         try:
             with log.stage(log.SOLVE):
                 self._solve(dt, guess)
@@ -631,7 +633,7 @@ class ImplicitIntegrator(ParticleGridStages):
             self._advance(dt / 2, depth + 1, "inertial")
             return
         with log.stage(log.G2P):
-            self._g2p(dt)
+            self._g2p(dt, self._acc_local if self._accel_recorded else None)
             self._return_map()
         with log.stage(log.MIGRATION):
             self._check_domain(dt)
@@ -678,7 +680,10 @@ class ImplicitIntegrator(ParticleGridStages):
         return text
 
     def destroy(self) -> None:
-        for vec in (self._vol, self._vol_local, self._acc, self._acc_local):
+        for vec in (
+            self._vol, self._vol_local, self._acc_mom, self._acc_mom_local, self._acc,
+            self._acc_local,
+        ):  # fmt: skip
             vec.destroy()
         for obj in (self._X, self._G):
             if obj is not None:

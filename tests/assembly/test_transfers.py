@@ -121,43 +121,47 @@ def test_ghost_origin_shifts_indexing():
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_p2g_values_spreads_each_value_with_the_mass_weights(dim):
-    """p2g_values of the masses is p2g's nodal mass, of m_q u_q its momentum for C = 0."""
-    from pnetsim.assembly.transfers import p2g_values
-
+def test_p2g_extras_spread_volume_and_acceleration_with_the_mass_weights(dim):
+    """p2g's optional outputs: Σ_q w_iq V⁰_q is the nodal mass of particles of mass V⁰_q, and
+    Σ_q w_iq m_q a_q the momentum of velocities a_q at C = 0; the mass and momentum of the
+    same pass are those of p2g without them."""
     x, v, C, m, vol = _particles(dim)
+    a = np.random.default_rng(5).normal(size=v.shape)
+    tau = np.random.default_rng(6).normal(size=C.shape)
     grid_m, grid_p, origin = _grids(dim)
-    p2g(x, v, 0 * C, m, vol, np.zeros((len(m), dim, dim)), 0.0, 1.0 / DX, origin, grid_m, grid_p)
-    grid_s = np.zeros_like(grid_m)
-    p2g_values(x, m, 1.0 / DX, origin, grid_s)
-    assert np.allclose(grid_s, grid_m, rtol=1e-13, atol=0.0)
-    assert np.isclose(grid_s.sum(), m.sum(), rtol=1e-13)
-    grid_u = np.zeros_like(grid_p)
-    p2g_values(x, m[:, None] * v, 1.0 / DX, origin, grid_u)
-    assert np.allclose(grid_u, grid_p, rtol=1e-12, atol=1e-15)
+    p2g(x, v, C, m, vol, tau, 1e-3, 1.0 / DX, origin, grid_m, grid_p)
+    m2, p2, _ = _grids(dim)
+    grid_vol, grid_a = np.zeros_like(grid_m), np.zeros_like(grid_p)
+    p2g(x, v, C, m, vol, tau, 1e-3, 1.0 / DX, origin, m2, p2, grid_vol, a, grid_a)
+    np.testing.assert_array_equal(m2, grid_m)
+    np.testing.assert_array_equal(p2, grid_p)
+    vol_as_mass, _, _ = _grids(dim)
+    p2g(x, v, C, vol, vol, tau, 0.0, 1.0 / DX, origin, vol_as_mass, np.zeros_like(grid_p))
+    np.testing.assert_allclose(grid_vol, vol_as_mass, rtol=1e-13, atol=0.0)
+    assert np.isclose(grid_vol.sum(), vol.sum(), rtol=1e-13)
+    _, a_momentum, _ = _grids(dim)
+    p2g(x, a, 0 * C, m, vol, tau, 0.0, 1.0 / DX, origin, np.zeros_like(grid_m), a_momentum)
+    np.testing.assert_allclose(grid_a, a_momentum, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="accel and grid_a"):
+        p2g(x, v, C, m, vol, tau, 0.0, 1.0 / DX, origin, m2, p2, None, a, None)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_interpolate_is_g2p_velocity_and_reproduces_affine_fields(dim):
-    """interpolate(u) = Σ_i w_iq u_i: g2p's velocity, and exact for u(x) = b + A x."""
-    from pnetsim.assembly.transfers import interpolate
-
+def test_g2p_second_field_is_its_velocity_interpolation_and_changes_nothing_else(dim):
+    """g2p's optional field a: accel_q = Σ_i w_iq a_i at the old positions, exact for an affine
+    a(x) = b + A x, and v, C, F, x as without it."""
     x, v, C, _, _ = _particles(dim)
     rng = np.random.default_rng(3)
     A, b = rng.normal(size=(dim, dim)), rng.normal(size=dim)
-    grid_u = _node_positions(dim) @ A.T + b
-    out = np.empty((len(x), dim))
-    interpolate(grid_u, 1.0 / DX, np.zeros(dim, np.int64), x, out)
-    np.testing.assert_allclose(out, x @ A.T + b, rtol=1e-12, atol=1e-12)
-    g2p_v, g2p_x = np.empty_like(v), x.copy()
-    g2p(
-        grid_u,
-        1.0 / DX,
-        np.zeros(dim, np.int64),
-        0.0,
-        g2p_x,
-        g2p_v,
-        C.copy(),
-        np.tile(np.eye(dim), (len(x), 1, 1)),
-    )
-    np.testing.assert_allclose(out, g2p_v, rtol=1e-13, atol=1e-13)
+    grid_a = _node_positions(dim) @ A.T + b
+    grid_v = _node_positions(dim) @ rng.normal(size=(dim, dim)).T
+    origin, F0 = np.zeros(dim, np.int64), np.tile(np.eye(dim), (len(x), 1, 1))
+    plain = [x.copy(), v.copy(), C.copy(), F0.copy()]
+    g2p(grid_v, 1.0 / DX, origin, 1e-3, *plain)
+    fused, accel = [x.copy(), v.copy(), C.copy(), F0.copy()], np.empty_like(v)
+    g2p(grid_v, 1.0 / DX, origin, 1e-3, *fused, grid_a, accel)
+    np.testing.assert_allclose(accel, x @ A.T + b, rtol=1e-12, atol=1e-12)
+    for got, want in zip(fused, plain, strict=True):
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="grid_a and accel"):
+        g2p(grid_v, 1.0 / DX, origin, 1e-3, *fused, grid_a, None)

@@ -629,7 +629,7 @@ def test_converged_fixed_point_balances_momentum_with_return_mapped_stresses():
     scene, imp = build(_column(tolerance=1e-9, max_fixed_point_iterations=400), comm=MPI.COMM_SELF)
     for _ in range(5):
         imp.step(scene.integrator.dt)
-    imp._transfer(stress_scale=0.0)
+    imp._momentum_p2g()
     imp._solve(scene.integrator.dt, "previous")
     pot = imp.potential
     pot.expand(pot.deform(imp._X))

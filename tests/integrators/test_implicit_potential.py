@@ -46,7 +46,7 @@ def _integrator(dim: int, material: dict, dt: float = 1e-3):
     particles.v[:] = 0.2 * rng.standard_normal(particles.v.shape)
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
     integ = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
-    integ._transfer(stress_scale=0.0)
+    integ._momentum_p2g()
     v_star = integ._predict(dt, "inertial")
     integ.potential.begin(particles, integ._material_groups(), dt, v_star, integ._held)
     if integ.relaxed:
