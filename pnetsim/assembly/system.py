@@ -20,6 +20,7 @@ The Hessian is accumulated straight into the COO value array ``values``.
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
@@ -42,6 +43,23 @@ from pnetsim.grid import Grid
 #: 3D snowball's powder front (4e-16 kg against a median 1e-4 kg) made the inode block SOR
 #: of both GAMG solvers fail with a zero pivot (KSP DIVERGED_PCSETUP_FAILED) at every Δt.
 NEGLIGIBLE_MASS = 1e-10
+
+
+@nb.njit(cache=True)
+def _number_slots(ghost_index, ghost_mass, node_slot, slot_global, slot_mass) -> int:
+    """One pass over the ghosted block: ``node_slot`` ← each node's slot (its rank among the
+    nodes with a global index ≥ 0, in block order) or −1; per slot its global index and mass.
+    Returns the slot count."""
+    n = 0
+    for k in range(ghost_index.shape[0]):
+        if ghost_index[k] >= 0.0:
+            node_slot[k] = n
+            slot_global[n] = int(ghost_index[k])
+            slot_mass[n] = ghost_mass[k]
+            n += 1
+        else:
+            node_slot[k] = -1
+    return n
 
 
 class ActiveSystem:
@@ -97,12 +115,15 @@ class ActiveSystem:
         index[:] = -1.0
         index[self.owned_nodes] = start + np.arange(n_local)
         self.grid.scalar_da.globalToLocal(self._index, self._index_local)
-        ghost_index = self._index_local.getArray(readonly=True).astype(np.int64)
-        active = ghost_index >= 0
-        self.node_slot = np.where(active, np.cumsum(active) - 1, -1).astype(np.int64)
-        self.slot_global = ghost_index[active]
         self.grid.scalar_da.globalToLocal(mass, self._mass_local)
-        self.slot_mass = self._mass_local.getArray(readonly=True)[active].copy()
+        ghost_index = self._index_local.getArray(readonly=True)
+        self.node_slot = np.empty(ghost_index.shape[0], np.int64)
+        slot_global, slot_mass = np.empty_like(self.node_slot), np.empty(ghost_index.shape[0])
+        n_slots = _number_slots(
+            ghost_index, self._mass_local.getArray(readonly=True), self.node_slot, slot_global,
+            slot_mass,
+        )  # fmt: skip
+        self.slot_global, self.slot_mass = slot_global[:n_slots].copy(), slot_mass[:n_slots].copy()
         self.slot_owned = np.zeros(self.slot_global.shape[0], bool)
         self.slot_owned[self.node_slot[self._owned_in_ghost[self.owned_nodes]]] = True
         changed = (
