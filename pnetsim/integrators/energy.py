@@ -59,6 +59,23 @@ def _relax(F, F0, L, mu, nn, dnn, psi, P):
         psi[q] = nn[q] + acc
 
 
+@nb.njit(cache=True)
+def _yielded(Z, F0, moved):
+    """moved[q] ← ‖Z_q − F₀_q‖ > 1e-12 ‖F₀_q‖ (Frobenius): the return mapping moved F₀.
+    Returns how many it moved."""
+    count = 0
+    for q in range(F0.shape[0]):
+        dz = f = 0.0
+        for i in range(F0.shape[1]):
+            for j in range(F0.shape[2]):
+                e = Z[q, i, j] - F0[q, i, j]
+                dz += e * e
+                f += F0[q, i, j] * F0[q, i, j]
+        moved[q] = dz > 1e-24 * f
+        count += moved[q]
+    return count
+
+
 def _into(values: tuple[np.ndarray, np.ndarray], out: Outputs) -> tuple[np.ndarray, np.ndarray]:
     if out is None:
         return values
@@ -163,16 +180,15 @@ class RelaxedEnergy:
         self.model.return_map(Z, h, tau_out=tau)
         G = piola_from_kirchhoff(tau, F0)
         self.h = h
-        dZ = Z - F0  # ‖Z − F₀‖ > 1e-12 ‖F₀‖ (Frobenius; einsum is 8x faster than max)
-        moved = np.einsum("qij,qij->q", dZ, dZ) > 1e-24 * np.einsum("qij,qij->q", F0, F0)
-        self.yielding = int(moved.sum())
+        moved = np.empty(F0.shape[0], np.bool_)
+        self.yielding = _yielded(Z, F0, moved)
         if self.network is not None:  # its values belong to the old expansion point
             self._evaluated = None
             q = np.flatnonzero(moved)
             self._plastic = (q, self.F0[q], h[q])
             # particles whose F₀ or h the network was not trained on
             self.outside = round(self.network.out_of_range(F0[q], h[q]) * q.size)
-        self.L = self._nn(F0)[1] - G
+        self.L = np.subtract(self._nn(F0)[1], G, out=G)
         self.mu = np.full(F0.shape[0], self.mu_s) if self.regularize == "all" else moved * self.mu_s
 
     def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
