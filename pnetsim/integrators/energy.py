@@ -76,6 +76,15 @@ def _yielded(Z, F0, moved):
     return count
 
 
+@nb.njit(cache=True)
+def _add_diagonal(H, mu):
+    """H[q] += μ_q I (compiled: numpy's strided or fancy-indexed diagonal took 0.26 and 2.4 ms
+    on sand2d's 20.9 k 4×4 blocks)."""
+    for q in range(H.shape[0]):
+        for r in range(H.shape[1]):
+            H[q, r, r] += mu[q]
+
+
 def _into(values: tuple[np.ndarray, np.ndarray], out: Outputs) -> tuple[np.ndarray, np.ndarray]:
     if out is None:
         return values
@@ -217,7 +226,5 @@ class RelaxedEnergy:
         if self.network is not None and self.hessian_kind == "network" and self._plastic[0].size:
             q, F0, h = self._plastic
             H[q] = project_spd(self.network.hessian(F[q], F0, h))
-        d2 = H.shape[1]
-        # the diagonals as one strided view: fancy indexing H[:, r, r] took 2.4 ms on sand2d
-        H.reshape(-1, d2 * d2)[:, :: d2 + 1] += self.mu[:, None]
+        _add_diagonal(H, self.mu)
         return H
