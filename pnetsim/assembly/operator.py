@@ -10,8 +10,9 @@ dominates (implicit CFL number c Δt / Δx of a few), preconditioned by the diag
 
     diag(H)_{iγ} = m_i + Δt² Σ_q V⁰_q Σ_{βε} A^q_{γβ, γε} b_{iqβ} b_{iqε},   b_iq = (F^n_q)ᵀ ∇w_iq.
 
-In 2D each particle's stencil (its slots and b_iq) is tabulated once per Newton matrix
-(``particle_data``); in 3D it is recomputed in every product, which measured faster there.
+In 2D each particle's stencil (its slots and b_iq) is tabulated once per Newton matrix, the
+diagonal in the same pass (``particle_data``); in 3D it is recomputed in every product, which
+measured faster there.
 
 Constrained components are identity rows and columns, as in the assembled matrix
 (``hessian.constrain_values``). ``HessianOperator`` is the context of a petsc4py Python matrix
@@ -29,24 +30,33 @@ from pnetsim.grid import Grid
 
 
 @nb.njit(cache=True)
-def _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C):
+def _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C, diag):
     """slots[q, k], b[q, k] = (F^n_q)ᵀ ∇w_kq for the 9 nodes k of particle q (row-major),
-    and C_q = Δt² V⁰_q A_q."""
+    C_q = Δt² V⁰_q A_q, and the particle part of diag H per slot (ADD into ``diag``)."""
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
         flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
-        for j in range(3):
-            for i in range(3):
-                k = 3 * j + i
-                slots[q, k] = node_slot[flat0 + j * sy + i]
-                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                b[q, k, 0] = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
-                b[q, k, 1] = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
         s = dt * dt * vol0[q]
         for r in range(4):
             for c in range(4):
                 C[q, r, c] = s * Hq[q, r, c]
+        for j in range(3):
+            for i in range(3):
+                k = 3 * j + i
+                n = node_slot[flat0 + j * sy + i]
+                slots[q, k] = n
+                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
+                b0 = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
+                b1 = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
+                b[q, k, 0], b[q, k, 1] = b0, b1
+                if n < 0:
+                    continue
+                for g in range(2):
+                    r = 2 * g
+                    acc = C[q, r, r] * b0 * b0 + C[q, r + 1, r + 1] * b1 * b1
+                    acc += (C[q, r, r + 1] + C[q, r + 1, r]) * b0 * b1
+                    diag[n, g] += acc
 
 
 @nb.njit(cache=True)
@@ -133,21 +143,6 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
 
 
 @nb.njit(cache=True)
-def _diagonal_2d(slots, b, C, diag):
-    for q in range(slots.shape[0]):
-        for k in range(9):
-            n = slots[q, k]
-            if n < 0:
-                continue
-            b0, b1 = b[q, k, 0], b[q, k, 1]
-            for g in range(2):
-                r = 2 * g
-                acc = C[q, r, r] * b0 * b0 + C[q, r + 1, r + 1] * b1 * b1
-                acc += (C[q, r, r + 1] + C[q, r + 1, r]) * b0 * b1
-                diag[n, g] += acc
-
-
-@nb.njit(cache=True)
 def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
@@ -175,17 +170,19 @@ def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
                         diag[n, g] += s * acc
 
 
-def particle_data(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot) -> tuple:
+def particle_data(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, n_slots) -> tuple:
     """What the products read per particle, prepared once per Newton matrix. 2D: each
     particle's 9 slots, b_iq = (F^n_q)ᵀ ∇w_iq and C_q = Δt² V⁰_q A_q (``_stencil_2d``), so a
-    product reads them instead of recomputing the weights (``bench/assembly_bench.py``). 3D:
-    the inputs as they are: there the 27-node stencil's 0.8 kB per particle made products
-    slower than recomputing it."""
+    product reads them instead of recomputing the weights (``bench/assembly_bench.py``), and
+    diag H's particle part on the ``n_slots`` slots, accumulated in the same pass. 3D: the
+    inputs as they are: there the 27-node stencil's 0.8 kB per particle made products slower
+    than recomputing it."""
     if x.shape[1] == 2:
         n = x.shape[0]
         slots, b, C = np.empty((n, 9), np.int32), np.empty((n, 9, 2)), np.empty_like(Hq)
-        _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C)
-        return slots, b, C
+        diag = np.zeros((n_slots, 2))
+        _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C, diag)
+        return slots, b, C, diag
     return Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot
 
 
@@ -193,13 +190,19 @@ def apply_hessian(data: tuple, u, f) -> None:
     """f[i] += Δt² Σ_q V⁰_q Σ_j B_iqᵀ A_q B_jq u_j (ADD): the particle part of H u, on the
     slots (``ActiveSystem.node_slot`` of each node of the ghosted block; −1: no unknown);
     ``data`` from ``particle_data``."""
-    (_apply_2d if u.shape[1] == 2 else _apply_3d)(*data, u, f)
+    if u.shape[1] == 2:
+        _apply_2d(*data[:3], u, f)
+    else:
+        _apply_3d(*data, u, f)
 
 
 def hessian_diagonal(data: tuple, diag) -> None:
     """diag[i, γ] += Δt² Σ_q V⁰_q b_iqᵀ A^q_{γ·,γ·} b_iq (ADD): diag H's particle part, on
-    the slots."""
-    (_diagonal_2d if diag.shape[1] == 2 else _diagonal_3d)(*data, diag)
+    the slots (2D: tabulated by ``particle_data``)."""
+    if diag.shape[1] == 2:
+        diag += data[3]
+    else:
+        _diagonal_3d(*data, diag)
 
 
 class HessianOperator:
@@ -251,8 +254,9 @@ class HessianOperator:
         constrained DOFs (bool, active layout) of the operator from now on."""
         sys, grid = self.system, self.grid
         self._data = particle_data(
-            Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, sys.node_slot
-        )
+            Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, sys.node_slot,
+            sys.slot_global.shape[0],
+        )  # fmt: skip
         self._fixed = fixed
 
     def _particle_part(self, kernel, u: np.ndarray | None, out: PETSc.Vec) -> None:

@@ -183,6 +183,9 @@ class IncrementalPotential:
                 H[sl] = self.energies[i].hessian(F[sl])
             if self.operator is not None:
                 self.operator.set_particles(H, self.p.F, self.p.vol0, self.dt, self.p.x, self.fixed)
+                # a new state for PETSc: the preconditioner (Jacobi's diagonal) is rebuilt from
+                # these A_q, not kept from an earlier matrix on the same numbering
+                self.operator.mat.assemble()
             if P.getType() != PETSc.Mat.Type.PYTHON:
                 sys.assemble(H, self.p.F, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
             if J != P and J.getType() != PETSc.Mat.Type.PYTHON:

@@ -104,6 +104,35 @@ def test_a_resting_body_starts_each_step_at_its_solution_from_its_previous_accel
     assert_all_ranks(np.array_equal(q["accel"], np.zeros_like(q["accel"])), "inertial: unused")
 
 
+@pytest.mark.mpi
+def test_matrix_free_jacobi_is_rebuilt_from_every_new_newton_matrix():
+    """While a body rests the active numbering, and with it the operator's PETSc matrix, stays
+    the same from step to step; each step's new A_q must still reach the preconditioner (PETSc
+    rebuilds it only for a matrix of a new state): one diagonal per Newton matrix."""
+    data = scene_dict(
+        2,
+        materials={"m": dict(SOFT, E=1e5)},
+        boundary={"default": "separate", "y_min": "sticky"},
+        bodies=[_box(2, [0.3, 3 / 32], [0.6, 0.3])],
+        integrator={"dt": 2e-2, "type": "implicit"},
+    )
+    with petsc_options(pnetsim_matrix_free="true"):
+        scene, imp = build(data)
+    for _ in range(20):  # settled: the numbering no longer changes
+        imp.step(scene.integrator.dt)
+    op, mat = imp._operator, imp._operator.mat
+    diagonals = []
+    get_diagonal = op.getDiagonal
+    op.getDiagonal = lambda m, D: (diagonals.append(1), get_diagonal(m, D))
+    before = imp.potential.evaluations["hessian"]
+    for _ in range(4):
+        imp.step(scene.integrator.dt)
+    matrices = imp.potential.evaluations["hessian"] - before
+    assert_all_ranks(imp._operator.mat is mat, "the numbering changed: the test proves nothing")
+    assert_all_ranks(matrices == 4 and len(diagonals) == matrices, f"{len(diagonals)} diagonals")
+    imp.destroy()
+
+
 def test_a_wrong_previous_acceleration_costs_no_cutback(capsys):
     """A wrong ā (an impact reverses it): without an F₀ loop Newton starts from v*, the lower
     E; with one, the step that fails from ā is retried from v*, not cut back. Free fall,
