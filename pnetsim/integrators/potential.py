@@ -177,10 +177,13 @@ class IncrementalPotential:
         with log.stage(log.ASSEMBLY):
             grid, sys = self.grid, self.system
             F = self.deform(X)
-            d2 = grid.dim * grid.dim
-            H = np.empty((F.shape[0], d2, d2))
-            for i, sl in self.groups:
-                H[sl] = self.energies[i].hessian(F[sl])
+            if len(self.groups) == 1:  # one material: its blocks as they are, no copy
+                H = self.energies[self.groups[0][0]].hessian(F)
+            else:
+                d2 = grid.dim * grid.dim
+                H = np.empty((F.shape[0], d2, d2))
+                for i, sl in self.groups:
+                    H[sl] = self.energies[i].hessian(F[sl])
             if self.operator is not None:
                 self.operator.set_particles(H, self.p.F, self.p.vol0, self.dt, self.p.x, self.fixed)
                 # a new state for PETSc: the preconditioner (Jacobi's diagonal) is rebuilt from
