@@ -20,7 +20,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -40,7 +40,13 @@ from pnetsim.nn.contract import (
     material_table,
     parse_metadata,
 )
-from pnetsim.nn.hessian import is_plasticitynet, plasticitynet_hessian
+from pnetsim.nn.derivatives import (
+    NetworkParts,
+    is_plasticitynet,
+    network_parts,
+    plasticitynet_gradient,
+    plasticitynet_hessian,
+)
 from pnetsim.nn.network import SIGMA_FLOOR, PlasticityNet
 from pnetsim.nn.ranges import TrainingRanges, default_ranges, principal_log_stretches
 
@@ -78,6 +84,15 @@ def compiled_frame(F0: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     )
 
 
+#: How ``EnergyModel.gradient`` differentiates the network.
+GradientMethod = Literal["auto", "autograd", "closed"]
+#: The largest batch (per dimension) whose gradient ``"auto"`` takes in closed form. Measured
+#: (``bench/network_gradient.py``, docs/models.md "Cost"): in 2D the closed form took 0.5–0.8
+#: of autograd's time up to 1000 particles and the same within noise above; in 3D, where the
+#: features' Jacobian is a scatter, 0.5–0.9 up to 300 and 1.1–1.8 from 1000 on.
+CLOSED_FORM_MAX_BATCH = {2: math.inf, 3: 400}
+
+
 @dataclass
 class EnergyModel:
     """A loaded energy, checked against one material; ``scale`` = E_scene / E_model."""
@@ -90,10 +105,20 @@ class EnergyModel:
     _f0: np.ndarray | None = field(default=None, repr=False)
     _frame: tuple | None = field(default=None, repr=False)
     _compiled_frame: bool | None = field(default=None, repr=False)
+    _parts: NetworkParts | bool | None = field(default=None, repr=False)
 
     @property
     def split(self) -> bool:
         return hasattr(self.module, "energy_in_frame") and hasattr(self.module, "frame")
+
+    @property
+    def closed_form(self) -> NetworkParts | None:
+        """The module's ``NetworkParts`` where the closed-form derivatives apply (a
+        PlasticityNet with the split frame), else None; read once."""
+        if self._parts is None:
+            plain = self.split and is_plasticitynet(self.module)
+            self._parts = network_parts(self.module) if plain else False
+        return self._parts or None
 
     def _frame_of(self, F0: np.ndarray) -> tuple:
         """F₀'s frame, reused while the same F₀ values come back (one SVD per F₀ iterate)."""
@@ -156,12 +181,27 @@ class EnergyModel:
         return n
 
     def gradient(
-        self, F: np.ndarray, F0: np.ndarray, h: np.ndarray
+        self, F: np.ndarray, F0: np.ndarray, h: np.ndarray, method: GradientMethod = "auto"
     ) -> tuple[np.ndarray, np.ndarray]:
-        """NN (N,) and P = ∂NN/∂F (N, d, d), E-rescaled."""
+        """NN (N,) and P = ∂NN/∂F (N, d, d), E-rescaled.
+
+        ``method``: ``"closed"``, the closed form of ``pnetsim.nn.derivatives`` (PlasticityNet
+        files only: no autograd graph to build, which is most of a small batch's cost);
+        ``"autograd"``, backward through the module; ``"auto"``, the closed form for a
+        PlasticityNet batch of at most ``CLOSED_FORM_MAX_BATCH[d]`` particles, else autograd
+        (``bench/network_gradient.py``)."""
         n = self._check(F, F0, h)
         if n == 0:
             return np.zeros(0), np.zeros((0, self.dim, self.dim))
+        if method == "closed" and self.closed_form is None:
+            raise ValueError(f"{self.path}: no closed-form gradient (not a PlasticityNet)")
+        if method == "auto":
+            small = n <= CLOSED_FORM_MAX_BATCH[self.dim]
+            method = "closed" if small and self.closed_form is not None else "autograd"
+        if method == "closed":
+            fr = self._frame_of(F0)
+            psi, P = plasticitynet_gradient(self.closed_form, _t(F), fr, _t(self._clamped(h)))
+            return self.scale * psi.numpy(), self.scale * P.numpy()
         Ft = _t(F).requires_grad_(True)
         psi = self._energy(Ft, F0, h)
         (P,) = torch.autograd.grad(psi.sum(), Ft)
@@ -186,7 +226,7 @@ class EnergyModel:
     ) -> np.ndarray:
         """∂²NN/∂F² (N, d², d²), F flattened row-major (index a·d + b), symmetrized.
 
-        PlasticityNet files: the closed form of ``pnetsim.nn.hessian`` (one batched pass).
+        PlasticityNet files: the closed form of ``pnetsim.nn.derivatives`` (one batched pass).
         Other modules, or ``autograd=True``: double backward, one backward pass per row of the
         d²×d² block, which measured faster than ``is_grads_batched`` and torch.func
         (docs/models.md, "Cost").
@@ -195,9 +235,9 @@ class EnergyModel:
         d2 = self.dim * self.dim
         if n == 0:
             return np.zeros((0, d2, d2))
-        if not autograd and self.split and is_plasticitynet(self.module):
+        if not autograd and self.closed_form is not None:
             fr = self._frame_of(F0)
-            H = plasticitynet_hessian(self.module, _t(F), fr, _t(self._clamped(h))).numpy()
+            H = plasticitynet_hessian(self.closed_form, _t(F), fr, _t(self._clamped(h))).numpy()
             return self.scale * 0.5 * (H + H.transpose(0, 2, 1))
         Ft = _t(F).requires_grad_(True)
         psi = self._energy(Ft, F0, h)

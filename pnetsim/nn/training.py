@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from pnetsim.constitutive.model import STATE_FIELDS, ConstitutiveModel
-from pnetsim.nn.hessian import plasticitynet_hessian
+from pnetsim.nn.derivatives import network_parts, plasticitynet_hessian
 from pnetsim.nn.network import PlasticityNet
 from pnetsim.nn.ranges import TrainingRanges
 from pnetsim.nn.torchscript import (
@@ -289,7 +289,7 @@ def gradient_cost_us(net: torch.nn.Module, dim: int, n: int = 20000, repeats: in
             for k in range(dim * dim):
                 torch.autograd.grad(P[:, k].sum(), Ft, retain_graph=True)
             t3 = time.perf_counter()
-            plasticitynet_hessian(net, F, (U0, l0, V0), h)
+            plasticitynet_hessian(network_parts(net), F, (U0, l0, V0), h)
             t4 = time.perf_counter()
             tf.append(t1 - t0)
             tg.append(t2 - t1)

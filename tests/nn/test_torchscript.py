@@ -124,6 +124,8 @@ def test_a_plain_energy_with_metadata_loads_and_differentiates(tmp_path):
     psi, P = model.gradient(F, F.copy(), np.zeros((32, 2)))
     np.testing.assert_allclose(psi, ref.energy_density(F), rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(P, ref.first_piola(F), rtol=1e-10, atol=1e-6)
+    with pytest.raises(ValueError, match="no closed-form gradient"):
+        model.gradient(F, F.copy(), np.zeros((32, 2)), method="closed")
 
 
 def test_young_modulus_rescales_the_energy(files):
@@ -239,6 +241,21 @@ def test_closed_form_hessian_equals_double_backward(tmp_path, dim, activation):
     np.testing.assert_allclose(
         H, model.hessian(F, F0, h, autograd=True), rtol=0, atol=1e-12 * np.abs(H).max()
     )
+
+
+@pytest.mark.parametrize("activation", ["softplus", "tanh", "silu"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_closed_form_gradient_equals_backward(tmp_path, dim, activation):
+    m = snow(dim)
+    model = load_energy(random_energy(m, tmp_path / "m.pt", seed=4, activation=activation), m)
+    F, F0, h = batch(dim, 50, np.random.default_rng(5))
+    psi, P = model.gradient(F, F0, h, method="closed")
+    psi_ad, P_ad = model.gradient(F, F0, h, method="autograd")
+    np.testing.assert_allclose(psi, psi_ad, rtol=0, atol=1e-13 * np.abs(psi_ad).max())
+    np.testing.assert_allclose(P, P_ad, rtol=0, atol=1e-12 * np.abs(P_ad).max())
+    assert not np.allclose(P, 0.0)
+    # "auto" (the default) takes the closed form on a batch this small
+    np.testing.assert_array_equal(model.gradient(F, F0, h)[1], P)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -1,15 +1,21 @@
-"""Closed-form ∂²NN/∂F² of a PlasticityNet (``pnetsim.nn.network``): one batched pass.
+"""Closed-form ∂NN/∂F and ∂²NN/∂F² of a PlasticityNet (``pnetsim.nn.network``): one batched
+pass each, no autograd graph.
 
 For the MLP ``y(x)`` (linear layers ``z_l = W_l a_{l−1} + b_l``, ``a_l = σ(z_l)``, output
-``w·a_L``) the input Hessian is ``Σ_l J_lᵀ diag(δ_l ⊙ σ''(z_l)) J_l`` with ``J_l = ∂z_l/∂x``
-(propagated forward) and ``δ_l = ∂y/∂a_l`` (propagated backward): linear layers add no
-curvature. The features are ``A = (U₀ᵀ F V₀) Σ₀⁻¹ − I`` over the box (linear in F) and, in 3D,
-the quadratic and cubic sign invariants of A, whose Jacobian and second derivatives are written
-out below. ``EnergyModel.hessian`` uses this when the file is a PlasticityNet and checks it
-against double backward in the tests; it is several times faster (docs/models.md, "Cost").
+``w·a_L``) the input gradient is ``δ_0`` of the backward recursion ``δ_L = w``,
+``δ_{l−1} = W_lᵀ (δ_l ⊙ σ'(z_l))``, and the input Hessian is
+``Σ_l J_lᵀ diag(δ_l ⊙ σ''(z_l)) J_l`` with ``J_l = ∂z_l/∂x`` (propagated forward): linear
+layers add no curvature. The features are ``A = (U₀ᵀ F V₀) Σ₀⁻¹ − I`` over the box (linear in
+F) and, in 3D, the quadratic and cubic sign invariants of A, whose Jacobian and second
+derivatives are written out below; through the frame, ∂NN/∂F = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ with e the
+energy scale (the box cancels). ``EnergyModel`` uses these when the file is a PlasticityNet and
+the tests check them against autograd; they are faster (docs/models.md, "Cost").
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 
@@ -17,6 +23,19 @@ import torch
 _DIAG = (0, 4, 8)
 _PA = (1, 5, 2)  # A01, A12, A02
 _PB = (3, 7, 6)  # A10, A21, A20
+
+
+def _act1(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """σ(z), σ'(z)."""
+    if name == "softplus":
+        return torch.nn.functional.softplus(z), torch.sigmoid(z)
+    if name == "tanh":
+        t = torch.tanh(z)
+        return t, 1.0 - t * t
+    if name == "silu":
+        s = torch.sigmoid(z)
+        return z * s, s + z * s * (1.0 - s)
+    raise ValueError(f"unknown activation {name!r}")
 
 
 def _act(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -31,6 +50,23 @@ def _act(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
         s = torch.sigmoid(z)
         return z * s, s + z * s * (1.0 - s), s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
     raise ValueError(f"unknown activation {name!r}")
+
+
+def mlp_input_gradient(
+    linears: list[tuple[torch.Tensor, torch.Tensor]], activation: str, x: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(y (n,), ∂y/∂x (n, k)) of y = MLP(x) with hidden ``linears[:-1]``."""
+    a = x
+    slopes = []
+    for W, b in linears[:-1]:
+        a, s1 = _act1(activation, torch.addmm(b, a, W.T))
+        slopes.append((W, s1))
+    w, b = linears[-1]
+    y = torch.addmm(b, a, w.T).squeeze(-1)
+    delta = w[0].expand(x.shape[0], -1)
+    for W, s1 in reversed(slopes):
+        delta = (delta * s1) @ W
+    return y, delta
 
 
 def mlp_input_hessian(
@@ -110,8 +146,8 @@ def _tables() -> dict[str, torch.Tensor]:
 _T = _tables()
 
 
-def _feature_derivatives(A: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """3D: J_f (n, 20, 9) = ∂f/∂vec(A) and Σ_k g_k ∂²f_k/∂vec(A)² (n, 9, 9)."""
+def _feature_jacobian(A: torch.Tensor) -> torch.Tensor:
+    """3D: J_f (n, 20, 9) = ∂f/∂vec(A)."""
     n = A.shape[0]
     a = A.reshape(n, 9)
     t = _T
@@ -119,23 +155,81 @@ def _feature_derivatives(A: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor
     J[:, t["jc_pos"]] = t["jc_val"]
     J.index_add_(1, t["jl_pos"], a[:, t["jl_src"]] * t["jl_coef"])
     J.index_add_(1, t["jp_pos"], a[:, t["jp_s1"]] * a[:, t["jp_s2"]])
+    return J.reshape(n, 20, 9)
+
+
+def _feature_derivatives(A: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """3D: J_f (n, 20, 9) = ∂f/∂vec(A) and Σ_k g_k ∂²f_k/∂vec(A)² (n, 9, 9)."""
+    n = A.shape[0]
+    a = A.reshape(n, 9)
+    t = _T
+    J = _feature_jacobian(A)
     S = torch.zeros(n, 81, dtype=A.dtype)
     S.index_add_(1, t["sc_pos"], g[:, t["sc_feat"]] * t["sc_val"])
     S.index_add_(1, t["sl_pos"], g[:, t["sl_feat"]] * a[:, t["sl_src"]])
-    return J.reshape(n, 20, 9), S.reshape(n, 9, 9)
+    return J, S.reshape(n, 9, 9)
 
 
-def plasticitynet_hessian(module, F: torch.Tensor, frame: tuple, h: torch.Tensor) -> torch.Tensor:
-    """∂²NN/∂F² (n, d², d²) of a PlasticityNet ``module`` (TorchScript or eager) at F."""
+@dataclass(frozen=True)
+class NetworkParts:
+    """What the closed forms read from a PlasticityNet module, read once: attribute access on
+    a TorchScript module costs microseconds, which a call on a few hundred particles feels.
+    The weights are the module's own tensors (no copy)."""
+
+    linears: list[tuple[torch.Tensor, torch.Tensor]]
+    activation: str
+    box: float
+    energy_scale: float
+    features: Callable
+
+
+def network_parts(module) -> NetworkParts:
+    """The ``NetworkParts`` of a PlasticityNet ``module`` (TorchScript or eager)."""
+    layers = [c for _, c in module.mlp.named_children()]
+    return NetworkParts(
+        linears=[(m.weight.detach(), m.bias.detach()) for m in layers if hasattr(m, "weight")],
+        activation=_activation_name(layers),
+        box=float(module.box),
+        energy_scale=float(module.energy_scale),
+        features=module.features,
+    )
+
+
+def _relative_stretch(F: torch.Tensor, frame: tuple, box: float) -> torch.Tensor:
+    """A = ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box."""
+    U0, l0, V0 = frame
+    eye = torch.eye(F.shape[-1], dtype=F.dtype)
+    return (U0.transpose(-1, -2) @ F @ V0 / torch.exp(l0)[:, None, :] - eye) / box
+
+
+def plasticitynet_gradient(
+    net: NetworkParts, F: torch.Tensor, frame: tuple, h: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(NN (n,), ∂NN/∂F (n, d, d)) of a PlasticityNet (its ``network_parts``) at F."""
     U0, l0, V0 = frame
     n, d = F.shape[0], F.shape[-1]
-    box = float(module.box)
-    layers = [c for _, c in module.mlp.named_children()]
-    linears = [(m.weight, m.bias) for m in layers if hasattr(m, "weight")]
-    activation = _activation_name(layers)
+    box, scale = net.box, net.energy_scale
     with torch.no_grad():
-        x = module.features(F, U0, l0, V0, h)
-        gx, Hx = mlp_input_hessian(linears, activation, x)
+        y, gx = mlp_input_gradient(net.linears, net.activation, net.features(F, U0, l0, V0, h))
+        if d == 2:
+            gA = gx[:, :4]
+        else:
+            Jf = _feature_jacobian(_relative_stretch(F, frame, box))
+            gA = torch.bmm(gx[:, None, :20], Jf)[:, 0]
+        gA = gA.reshape(n, d, d) / torch.exp(l0)[:, None, :]
+        return scale * box * y, scale * (U0 @ gA @ V0.transpose(-1, -2))
+
+
+def plasticitynet_hessian(
+    net: NetworkParts, F: torch.Tensor, frame: tuple, h: torch.Tensor
+) -> torch.Tensor:
+    """∂²NN/∂F² (n, d², d²) of a PlasticityNet (its ``network_parts``) at F."""
+    U0, l0, V0 = frame
+    n, d = F.shape[0], F.shape[-1]
+    box = net.box
+    with torch.no_grad():
+        x = net.features(F, U0, l0, V0, h)
+        gx, Hx = mlp_input_hessian(net.linears, net.activation, x)
         # T = ∂vec(A)/∂vec(F): A_ab = (U0ᵀ F V0)_ab / (S_b box) − δ_ab/box
         S = torch.exp(l0)
         Vs = V0 / (S * box)[:, None, :]  # column b of V0 over S_b box
@@ -144,11 +238,10 @@ def plasticitynet_hessian(module, F: torch.Tensor, frame: tuple, h: torch.Tensor
         if d == 2:
             HA = Hx[:, :4, :4]
         else:
-            A = (U0.transpose(-1, -2) @ F @ V0 / S[:, None, :] - torch.eye(3, dtype=F.dtype)) / box
-            Jf, S2 = _feature_derivatives(A, gx[:, :20])
+            Jf, S2 = _feature_derivatives(_relative_stretch(F, frame, box), gx[:, :20])
             HA = Jf.transpose(1, 2) @ Hx[:, :20, :20] @ Jf + S2
         H = T.transpose(1, 2) @ HA @ T
-    return float(module.energy_scale) * box * H
+    return net.energy_scale * box * H
 
 
 def _activation_name(layers) -> str:

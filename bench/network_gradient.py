@@ -1,0 +1,74 @@
+#!/usr/bin/env python
+"""The network energy's gradient, closed form against autograd, by batch size (one thread).
+
+    .venv/bin/python bench/network_gradient.py [models/snow2d.pt ...] [--sizes 50,200,...]
+
+For each PlasticityNet file and batch size N it draws N pairs (F, F₀) near the identity,
+caches F₀'s frame (as the solver's repeated calls find it) and prints the median wall time of
+``EnergyModel.gradient`` through autograd and in closed form (``pnetsim.nn.derivatives``), and
+their ratio. The closed form has no autograd graph to build, which is most of the cost of a
+small batch; on large ones autograd's fused backward is faster. ``EnergyModel`` switches at
+``CLOSED_FORM_MAX_BATCH``, chosen from this table (docs/models.md, "Cost").
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "train"))
+
+from accuracy import material_of  # noqa: E402
+
+from pnetsim.nn import load_energy  # noqa: E402
+from pnetsim.nn.torchscript import CLOSED_FORM_MAX_BATCH  # noqa: E402
+
+DEFAULT_MODELS = ("models/snow2d.pt", "models/sand2d.pt", "models/snow3d.pt", "models/sand3d.pt")
+
+
+def _median_us(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e6 * float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("models", nargs="*", default=[str(ROOT / m) for m in DEFAULT_MODELS])
+    ap.add_argument("--sizes", default="50,200,500,1000,2000,5000,13000")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    print(f"EnergyModel.gradient, median wall time in us; closed form up to N = "
+          f"{CLOSED_FORM_MAX_BATCH} (2D, 3D)")  # fmt: skip
+    print(f"{'model':<22} {'N':>6} {'autograd':>10} {'closed':>10} {'ratio':>6}")
+    for path in args.models:
+        material, meta = material_of(path)
+        model = load_energy(path, material)
+        d = meta["dim"]
+        rng = np.random.default_rng(0)
+        for n in (int(s) for s in args.sizes.split(",")):
+            F0 = np.eye(d) + 0.02 * rng.standard_normal((n, d, d))
+            F = F0 + 0.002 * rng.standard_normal((n, d, d))
+            h = np.zeros((n, 2))
+            repeat = max(5, 20000 // n)
+            auto, closed = (
+                _median_us(lambda m=method: model.gradient(F, F0, h, method=m), repeat)  # noqa: B023
+                for method in ("autograd", "closed")
+            )
+            print(f"{Path(path).name:<22} {n:>6} {auto:>10.0f} {closed:>10.0f} "
+                  f"{closed / auto:>6.2f}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
