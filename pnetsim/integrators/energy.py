@@ -172,7 +172,7 @@ class RelaxedEnergy:
         self.regularize = regularize
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
-        self.outside = 0
+        self._outside: int | None = 0  # ``outside``, None until asked for
         self._plastic: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q, F₀, h)
         self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last evaluation
 
@@ -195,10 +195,19 @@ class RelaxedEnergy:
             self._evaluated = None
             q = np.flatnonzero(moved)
             self._plastic = (q, self.F0[q], h[q])
-            # particles whose F₀ or h the network was not trained on
-            self.outside = round(self.network.out_of_range(F0[q], h[q]) * q.size)
+            self._outside = None
         self.L = np.subtract(self._nn(F0)[1], G, out=G)
         self.mu = np.full(F0.shape[0], self.mu_s) if self.regularize == "all" else moved * self.mu_s
+
+    @property
+    def outside(self) -> int:
+        """How many particles the network runs on at the current expansion point have an F₀
+        or h outside its training ranges (computed when asked: the progress line asks once
+        per frame, the F₀ loop moves the expansion point several times per step)."""
+        if self._outside is None:
+            _, F0, h = self._plastic
+            self._outside = round(self.network.out_of_range(F0, h) * F0.shape[0])
+        return self._outside
 
     def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(NN, ∂NN/∂F) at ``F``: ψ and its stress in one compiled pass, overwritten on the
