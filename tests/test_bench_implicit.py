@@ -73,3 +73,31 @@ def test_a_random_network_has_the_architecture_the_scene_ships(case):
     shipped = load_energy(config.network, model).metadata["architecture"] if config.network else {}
     assert arch["hidden"] == shipped.get("hidden", DEFAULT_HIDDEN)
     assert arch["hidden"] == {"snow2d": 16, "metal2d_stiff": DEFAULT_HIDDEN}[case]
+
+
+def _bench_script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_step_timeline_counts_every_step_and_fits_both_costs(capsys):
+    """bench/step_timeline.py: one row per F₀ count whose steps add up to the window, and a fit
+    whenever the counts differ."""
+    assert _bench_script("step_timeline").main(["--case", "snow2d_impact", "--steps", "45"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines()[2:] if line.split()[0].isdigit()]
+    assert sum(int(r[1]) for r in rows) == 45
+    assert len(rows) > 1 and "ms per F0 iteration" in out  # the impact starts by step 40
+
+
+def test_the_network_gradient_bench_times_both_methods(capsys):
+    """bench/network_gradient.py: a row per model and batch size with both timings."""
+    model = str(ROOT / "models" / "snow2d.pt")
+    assert _bench_script("network_gradient").main([model, "--sizes", "10,20"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines() if "snow2d.pt" in line]
+    assert [int(r[1]) for r in rows] == [10, 20]
+    assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
