@@ -105,6 +105,11 @@ MATRIX_FREE_NORM = PETSc.KSP.NormType.NATURAL
 #: metal's condensed energy under ``-snes_type newtontr`` "converged" in one iteration per step
 #: while the ball fell through the bar (runs/experiments/README.md, "metal2d_stiff"). Refused.
 TRUST_REGION_TYPES = ("newtontr", "newtontrdc")
+#: PETSc's initial-guess option of a KSP (``-ksp_guess_type fischer|pod``): its saved vectors
+#: keep the size of the first system, and the active DOFs change in number as bodies move
+#: (PETSc 3.26 stops with "Incompatible vector local lengths" at the next solve; measured
+#: before the size changed, sand2d: CG iterations 7.23 → 6.58–6.73 per Newton step). Refused.
+GUESS_OPTION = "ksp_guess_type"
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -280,6 +285,15 @@ class ImplicitIntegrator(ParticleGridStages):
                 f"use -pc_type "
                 f"{' or '.join(MATRIX_FREE_PCS)}, or add -{MATRIX_FREE_OPTION} false",
             )
+        for prefix in (ksp.getOptionsPrefix() or "", ROBUST_PREFIX):
+            if opts.hasName(prefix + GUESS_OPTION):
+                raise SceneError(
+                    f"-{prefix}{GUESS_OPTION}",
+                    "a KSP initial guess keeps vectors of the system's first size, and the "
+                    "implicit system's size changes whenever nodes gain or lose mass: PETSc "
+                    "would stop at the next solve. Leave it out (Newton already starts from "
+                    "the previous acceleration)",
+                )
         if snes.getType() in TRUST_REGION_TYPES:
             raise SceneError(
                 "-snes_type",

@@ -390,6 +390,19 @@ def test_a_trust_region_snes_is_refused_before_any_output(snes_type, tmp_path):
         assert not out.exists()
 
 
+@pytest.mark.parametrize("option", ["ksp_guess_type", "robust_ksp_guess_type"])
+def test_a_ksp_initial_guess_is_refused_before_any_output(option, tmp_path):
+    """PETSc's KSPGuess keeps vectors of the first system's size, which the active DOFs change
+    as bodies move: refused with the option's name, not a PETSc size error steps later."""
+    with petsc_options(**{option: "fischer"}):
+        with pytest.raises(SceneError, match=rf"-{option}.*size"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        out = tmp_path / "run"
+        with pytest.raises(SceneError, match=f"-{option}"):
+            Simulation(scene_from_dict(_drop(dt=5e-3)), out, comm=MPI.COMM_SELF)
+        assert not out.exists()
+
+
 def test_a_petsc_error_in_the_solve_stops_naming_the_step():
     from petsc4py import PETSc
 
