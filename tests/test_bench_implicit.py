@@ -101,3 +101,15 @@ def test_the_network_gradient_bench_times_both_methods(capsys):
     rows = [line.split() for line in capsys.readouterr().out.splitlines() if "snow2d.pt" in line]
     assert [int(r[1]) for r in rows] == [10, 20]
     assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
+
+
+def test_the_fixed_point_tail_counts_iterations_of_the_monitor(capsys):
+    """bench/fixed_point_tail.py: counts out of the monitor's lines, none above the total."""
+    import re
+
+    assert _bench_script("fixed_point_tail").main(["--case", "sand2d_coarse"]) == 0
+    out = capsys.readouterr().out
+    n = int(re.search(r"(\d+) F0 iterations", out).group(1))
+    few = int(re.search(r"above the tolerance: (\d+)", out).group(1))
+    very_few = int(re.search(r"DOFs above: (\d+)", out).group(1))
+    assert n >= 41 and 0 <= few <= n and 0 <= very_few <= n  # at least one per step
