@@ -87,15 +87,22 @@ def main(argv: list[str] | None = None) -> int:
     }
 
     p = integ.particles
-    v = np.random.default_rng(0).standard_normal((sys_.node_slot.shape[0], d))  # ghosted block
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((sys_.slot_global.shape[0], d))  # the slots
+    light = rng.standard_normal((sys_.node_slot.shape[0], d))  # the ghosted block
     F = np.empty_like(p.F)
+    slot = sys_.node_slot
     gather = _median_seconds(
-        lambda: gather_deformation(v, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F),
+        lambda: gather_deformation(
+            u, light, slot, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F
+        ),
         args.repeat,
     )
-    f = np.zeros_like(v)
+    f = np.zeros_like(u)
     scatter = _median_seconds(
-        lambda: scatter_stress(F, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, f),
+        lambda: scatter_stress(
+            F, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, slot, f
+        ),
         args.repeat,
     )
     H = np.zeros((len(p), d * d, d * d))

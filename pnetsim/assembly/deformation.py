@@ -9,10 +9,15 @@ grid forces (the internal-force part of ∇E):
 
     f_i = Δt Σ_q V⁰_q P_q (F^n_q)ᵀ ∇w_iq    (= Σ_q V⁰_q ∂Ψ(F_q(v))/∂v_i).
 
-Grid arrays are ghosted local blocks flattened to ``(nodes, d)`` with the block's global
-origin and ``block_strides``; every particle's stencil lies inside the block. One compiled
-kernel per dimension, its loops over the 3^d nodes unrolled (``assembly.stencil`` gives the
-same nodes and gradients through per-node arrays, for the Hessian).
+The trial velocities live on the system's *slots* (``ActiveSystem.node_slot``: each node of
+the ghosted block has a slot index, or −1 where it is no unknown), so a call costs
+O(particles + active nodes) whatever the grid's size; a node without a slot contributes
+the velocity ``light`` holds for it (the prescribed velocity of a light node, zero on empty
+ones). Forces go to the slots only: nodes without one are no unknowns. Positions are
+indexed through the ghosted block's global origin and ``block_strides``; every particle's
+stencil lies inside the block. One compiled kernel per dimension, its loops over the 3^d
+nodes unrolled (``assembly.stencil`` gives the same nodes and gradients through per-node
+arrays, for the Hessian).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ def base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz):
 
 
 @nb.njit(cache=True)
-def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
+def _gather_2d(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
@@ -53,7 +58,11 @@ def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
                 n = row + i
                 gx = dwx[i] * wy[j]
                 gy = wx[i] * dwy[j]
-                u0, u1 = grid_v[n, 0], grid_v[n, 1]
+                s = node_slot[n]
+                if s >= 0:
+                    u0, u1 = u[s, 0], u[s, 1]
+                else:
+                    u0, u1 = light[n, 0], light[n, 1]
                 g00 += u0 * gx
                 g01 += u0 * gy
                 g10 += u1 * gx
@@ -65,7 +74,7 @@ def _gather_2d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
 
 
 @nb.njit(cache=True)
-def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
+def _gather_3d(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
@@ -80,11 +89,12 @@ def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
                 for i in range(3):
                     n = row + i
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
+                    s = node_slot[n]
                     for a in range(3):
-                        u = grid_v[n, a]
-                        G[a, 0] += u * gx
-                        G[a, 1] += u * gy
-                        G[a, 2] += u * gz
+                        ua = u[s, a] if s >= 0 else light[n, a]
+                        G[a, 0] += ua * gx
+                        G[a, 1] += ua * gy
+                        G[a, 2] += ua * gz
         for a in range(3):
             for b in range(3):
                 F[q, a, b] = Fn[q, a, b] + dt * (
@@ -92,14 +102,15 @@ def _gather_3d(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
                 )
 
 
-def gather_deformation(grid_v, inv_dx, origin, strides, dt, x, Fn, F):
-    """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle."""
+def gather_deformation(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
+    """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle, with v_i = u[slot] on the
+    slots (``u`` ``(slots, d)``) and ``light[i]`` elsewhere (``(block nodes, d)``)."""
     kernel = _gather_2d if x.shape[1] == 2 else _gather_3d
-    kernel(grid_v, inv_dx, origin, strides, dt, x, Fn, F)
+    kernel(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F)
 
 
 @nb.njit(cache=True)
-def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
+def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
@@ -112,15 +123,17 @@ def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
         for j in range(3):
             row = flat0 + j * sy
             for i in range(3):
-                n = row + i
+                sl = node_slot[row + i]
+                if sl < 0:  # no unknown: its force is nobody's
+                    continue
                 gx = dwx[i] * wy[j]
                 gy = wx[i] * dwy[j]
-                grid_f[n, 0] += a00 * gx + a01 * gy
-                grid_f[n, 1] += a10 * gx + a11 * gy
+                f[sl, 0] += a00 * gx + a01 * gy
+                f[sl, 1] += a10 * gx + a11 * gy
 
 
 @nb.njit(cache=True)
-def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
+def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
@@ -138,13 +151,16 @@ def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
                 row = flat0 + k * sz + j * sy
                 wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
                 for i in range(3):
-                    n = row + i
+                    sl = node_slot[row + i]
+                    if sl < 0:
+                        continue
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
                     for a in range(3):
-                        grid_f[n, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
+                        f[sl, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
 
 
-def scatter_stress(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f):
-    """grid_f[i] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``grid_f``)."""
+def scatter_stress(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
+    """f[slot(i)] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``f``,
+    ``(slots, d)``), for the nodes i with a slot."""
     kernel = _scatter_2d if x.shape[1] == 2 else _scatter_3d
-    kernel(P, Fn, vol0, dt, x, inv_dx, origin, strides, grid_f)
+    kernel(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f)

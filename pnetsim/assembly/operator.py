@@ -217,16 +217,16 @@ def hessian_diagonal(data: tuple, diag) -> None:
 class HessianOperator:
     """Context of the Python matrix y = H x on an ``ActiveSystem``'s DOFs (module doc).
 
-    The kernels work on the system's *slots* (its active nodes in the ghosted block): a PETSc
-    scatter brings the direction's ghost slots from their owners and adds the products of
-    ghost slots back, so a product costs O(particles + active nodes), not O(grid nodes).
+    The kernels work on the system's *slots* (its active nodes in the ghosted block): the
+    system's ``SlotExchange`` brings the direction's ghost slots from their owners and adds the
+    products of ghost slots back, so a product costs O(particles + active nodes), not O(grid
+    nodes).
     ``set_particles`` hands it the particles' A_q for the current Newton step; ``resize``
-    makes a new matrix and scatter after the system's numbering changed."""
+    makes a new matrix after the system's numbering changed."""
 
     def __init__(self, grid: Grid, system) -> None:
         self.grid, self.system = grid, system
         self.mat: PETSc.Mat | None = None
-        self._work: tuple | None = None
         self._data: tuple | None = None
         self._fixed: np.ndarray | None = None
 
@@ -241,13 +241,6 @@ class HessianOperator:
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         mat.setOption(PETSc.Mat.Option.SPD, True)
         self.mat = mat
-        active = sys.create_vec()
-        slots = PETSc.Vec().createSeq(sys.slot_global.shape[0] * d, bsize=d, comm=PETSc.COMM_SELF)
-        dofs = (sys.slot_global[:, None] * d + np.arange(d)).ravel().astype(PETSc.IntType)
-        index = PETSc.IS().createGeneral(dofs, comm=PETSc.COMM_SELF)
-        scatter = PETSc.Scatter().create(active, index, slots, None)
-        index.destroy()
-        self._work = (active, slots, slots.duplicate(), scatter)
         return mat
 
     def set_particles(
@@ -270,19 +263,14 @@ class HessianOperator:
 
     def _particle_part(self, kernel, u: np.ndarray | None, out: PETSc.Vec) -> None:
         """out ← ``kernel``'s sum over the particles (of the direction ``u``, if any), added
-        over the slots of every rank. Collective."""
-        d = self.grid.dim
-        active, u_slots, f_slots, scatter = self._work
-        f_slots.zeroEntries()
-        f = f_slots.getArray().reshape(-1, d)
+        over the slots of every rank (``ActiveSystem.slots``). Collective."""
+        slots = self.system.slots()
+        f = slots.contributions()
         if u is None:
             kernel(self._data, f)
         else:
-            active.getArray()[:] = u
-            scatter.scatter(active, u_slots, PETSc.InsertMode.INSERT, PETSc.ScatterMode.FORWARD)
-            kernel(self._data, u_slots.getArray(readonly=True).reshape(-1, d), f)
-        out.zeroEntries()
-        scatter.scatter(f_slots, out, PETSc.InsertMode.ADD, PETSc.ScatterMode.REVERSE)
+            kernel(self._data, slots.to_slots(u), f)
+        slots.add_into(out)
 
     def mult(self, mat: PETSc.Mat, X: PETSc.Vec, Y: PETSc.Vec) -> None:
         """Y ← H X. Collective."""
@@ -302,10 +290,6 @@ class HessianOperator:
         diag[self._fixed] = 1.0
 
     def _free(self) -> None:
-        if self._work is not None:
-            for obj in self._work:
-                obj.destroy()
-            self._work = None
         if self.mat is not None:
             self.mat.destroy()
             self.mat = None

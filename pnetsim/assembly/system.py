@@ -62,6 +62,49 @@ def _number_slots(ghost_index, ghost_mass, node_slot, slot_global, slot_mass) ->
     return n
 
 
+class SlotExchange:
+    """An active vector's values on this rank's *slots* (its active nodes in the ghosted block,
+    ghosts included: ``ActiveSystem.node_slot``) and slot contributions summed back: one PETSc
+    scatter between the active layout and a local vector of d values per slot. It costs
+    O(slots), where the DMDA's global/local exchange costs O(grid nodes), most of them empty in
+    a sparse box. Work vectors ``u`` (values at the slots) and ``f`` (contributions to add)."""
+
+    def __init__(self, system: ActiveSystem) -> None:
+        d = system.dim
+        self.dim = d
+        self.active = system.create_vec()
+        n_slots = system.slot_global.shape[0]
+        self.u = PETSc.Vec().createSeq(n_slots * d, bsize=d, comm=PETSc.COMM_SELF)
+        self.f = self.u.duplicate()
+        dofs = (system.slot_global[:, None] * d + np.arange(d)).ravel().astype(PETSc.IntType)
+        index = PETSc.IS().createGeneral(dofs, comm=PETSc.COMM_SELF)
+        self.scatter = PETSc.Scatter().create(self.active, index, self.u, None)
+        index.destroy()
+
+    def to_slots(self, x: PETSc.Vec | np.ndarray) -> np.ndarray:
+        """``u`` ← the values of ``x`` (an active vector, or an array of its local values) at
+        every slot; returned as ``(slots, d)``. Collective."""
+        if not isinstance(x, PETSc.Vec):
+            self.active.getArray()[:] = x
+            x = self.active
+        self.scatter.scatter(x, self.u, PETSc.InsertMode.INSERT, PETSc.ScatterMode.FORWARD)
+        return self.u.getArray(readonly=True).reshape(-1, self.dim)
+
+    def contributions(self) -> np.ndarray:
+        """``f``, zeroed, as ``(slots, d)``: the kernels add into it."""
+        self.f.zeroEntries()
+        return self.f.getArray().reshape(-1, self.dim)
+
+    def add_into(self, out: PETSc.Vec) -> None:
+        """``out`` (active layout) ← the sum over ranks of ``f`` at each owned DOF. Collective."""
+        out.zeroEntries()
+        self.scatter.scatter(self.f, out, PETSc.InsertMode.ADD, PETSc.ScatterMode.REVERSE)
+
+    def destroy(self) -> None:
+        for obj in (self.active, self.u, self.f, self.scatter):
+            obj.destroy()
+
+
 class ActiveSystem:
     """Numbering of the active DOFs, the matrix on them and its COO value array."""
 
@@ -89,6 +132,7 @@ class ActiveSystem:
         self._owned_xyz = np.stack([m.ravel() for m in reversed(mesh)], axis=1)
         self._owned_in_ghost = (self._owned_xyz - self.origin) @ self.strides
         self.mat: PETSc.Mat | None = None
+        self._slots: SlotExchange | None = None
         self._key: tuple[np.ndarray, np.ndarray] | None = None
         self._stale = True  # the matrix does not match the numbering
         self.rebuilds = 0
@@ -134,10 +178,19 @@ class ActiveSystem:
         if self.comm.allreduce(changed, op=MPI.LOR):
             self._key = (self.node_slot, self.slot_global)
             self._stale = True
+            if self._slots is not None:
+                self._slots.destroy()
+                self._slots = None
             if self.assembled:
                 self.matrix()
             return True
         return False
+
+    def slots(self) -> SlotExchange:
+        """The ``SlotExchange`` of the current numbering (built on first use). Collective."""
+        if self._slots is None:
+            self._slots = SlotExchange(self)
+        return self._slots
 
     def matrix(self) -> PETSc.Mat:
         """The AIJ matrix on the current numbering, its COO pattern built if it is stale.
@@ -261,3 +314,5 @@ class ActiveSystem:
             obj.destroy()
         if self.mat is not None:
             self.mat.destroy()
+        if self._slots is not None:
+            self._slots.destroy()

@@ -31,10 +31,10 @@ class IncrementalPotential:
 
     def __init__(self, grid: Grid, system: ActiveSystem, energies: Sequence) -> None:
         self.grid, self.system, self.energies = grid, system, list(energies)
+        # the light nodes' prescribed velocities on the ghosted block (zero elsewhere), set once
+        # per step; the trial velocities themselves go through the system's slots
         self._v = grid.create_global()
         self._v_local = grid.create_local()
-        self._f = grid.create_global()
-        self._f_local = grid.create_local()
         self._cached: np.ndarray | None = None
         self._evaluated_for: np.ndarray | None = None  # the cached x ``psi``, ``P`` belong to
         self._reaction_for: np.ndarray | None = None  # the cached x ``reaction`` belongs to
@@ -69,6 +69,10 @@ class IncrementalPotential:
         self.P = np.empty_like(particles.F)
         for i, sl in groups:
             self.energies[i].begin(particles.state[sl])
+        sys, d = self.system, self.grid.dim
+        sys.to_grid(np.zeros(sys.n_local * d), self._v, v_light)
+        self.grid.da.globalToLocal(self._v, self._v_local)
+        self._light = self._v_local.getArray(readonly=True).reshape(-1, d)
         self.set_fixed(fixed)
 
     def set_fixed(self, fixed: np.ndarray) -> None:
@@ -86,10 +90,10 @@ class IncrementalPotential:
         if self.grid.comm.allreduce(same, op=MPI.LAND):  # every rank decides alike
             return self.F
         sys, grid = self.system, self.grid
-        sys.to_grid(x, self._v, self.v_light)
-        grid.da.globalToLocal(self._v, self._v_local)
         gather_deformation(
-            self._v_local.getArray(readonly=True).reshape(-1, grid.dim),
+            sys.slots().to_slots(X),
+            self._light,
+            sys.node_slot,
             grid.inv_dx,
             sys.origin,
             sys.strides,
@@ -137,7 +141,7 @@ class IncrementalPotential:
         with log.stage(log.ENERGY):
             grid, sys = self.grid, self.system
             self.evaluate(X)
-            self._f_local.zeroEntries()
+            slots = sys.slots()
             scatter_stress(
                 self.P,
                 self.p.F,
@@ -147,12 +151,11 @@ class IncrementalPotential:
                 grid.inv_dx,
                 sys.origin,
                 sys.strides,
-                self._f_local.getArray().reshape(-1, grid.dim),
+                sys.node_slot,
+                slots.contributions(),
             )
-            self._f.zeroEntries()
-            grid.da.localToGlobal(self._f_local, self._f, addv=PETSc.InsertMode.ADD)
+            slots.add_into(G)
             g = G.getArray()
-            sys.from_grid(self._f, g)
             g += self.mass * (X.getArray(readonly=True) - self.v_star)
             self.reaction = g.copy()
             self._reaction_for = self._cached
@@ -196,5 +199,5 @@ class IncrementalPotential:
             self.evaluations["hessian"] += 1
 
     def destroy(self) -> None:
-        for vec in (self._v, self._v_local, self._f, self._f_local):
+        for vec in (self._v, self._v_local):
             vec.destroy()
