@@ -40,16 +40,13 @@ def _act1(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _act(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """σ(z), σ'(z), σ''(z)."""
-    if name == "softplus":
-        s = torch.sigmoid(z)
-        return torch.nn.functional.softplus(z), s, s * (1.0 - s)
-    if name == "tanh":
-        t = torch.tanh(z)
-        return t, 1.0 - t * t, -2.0 * t * (1.0 - t * t)
-    if name == "silu":
-        s = torch.sigmoid(z)
-        return z * s, s + z * s * (1.0 - s), s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
-    raise ValueError(f"unknown activation {name!r}")
+    a, s1 = _act1(name, z)
+    if name == "softplus":  # σ' is the logistic s, σ'' = s (1 − s)
+        return a, s1, s1 * (1.0 - s1)
+    if name == "tanh":  # σ'' = −2 σ σ'
+        return a, s1, -2.0 * a * s1
+    s = torch.sigmoid(z)  # silu
+    return a, s1, s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
 
 
 def mlp_input_gradient(

@@ -19,6 +19,7 @@ import math
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -105,20 +106,16 @@ class EnergyModel:
     _f0: np.ndarray | None = field(default=None, repr=False)
     _frame: tuple | None = field(default=None, repr=False)
     _compiled_frame: bool | None = field(default=None, repr=False)
-    _parts: NetworkParts | bool | None = field(default=None, repr=False)
 
     @property
     def split(self) -> bool:
         return hasattr(self.module, "energy_in_frame") and hasattr(self.module, "frame")
 
-    @property
+    @cached_property
     def closed_form(self) -> NetworkParts | None:
         """The module's ``NetworkParts`` where the closed-form derivatives apply (a
         PlasticityNet with the split frame), else None; read once."""
-        if self._parts is None:
-            plain = self.split and is_plasticitynet(self.module)
-            self._parts = network_parts(self.module) if plain else False
-        return self._parts or None
+        return network_parts(self.module) if self.split and is_plasticitynet(self.module) else None
 
     def _frame_of(self, F0: np.ndarray) -> tuple:
         """F₀'s frame, reused while the same F₀ values come back (one SVD per F₀ iterate)."""
