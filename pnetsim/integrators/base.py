@@ -101,13 +101,16 @@ class ParticleGridStages:
         ``volume`` = (scalar local, scalar global vector) and the momentum Σ_q w_iq m_q a_q of a
         per-particle acceleration into ``accel`` = (a, local, global vector). Collective."""
         p, grid = self.particles, self.grid
-        local = [self._mass_local, self._mom_local]
+        pairs = [
+            (grid.scalar_da, self._mass_local, self._mass),
+            (grid.da, self._mom_local, self._mom),
+        ]  # (DMDA, local, global) of every field this pass splats
         if volume is not None:
-            local.append(volume[0])
+            pairs.append((grid.scalar_da, *volume))
         if accel is not None:
-            local.append(accel[1])
-        for vec in local:
-            vec.zeroEntries()
+            pairs.append((grid.da, *accel[1:]))
+        for _, local, _ in pairs:
+            local.zeroEntries()
         p2g(
             p.x,
             p.v,
@@ -124,14 +127,6 @@ class ParticleGridStages:
             None if accel is None else accel[0],
             None if accel is None else grid.local_view(accel[1]),
         )
-        pairs = [
-            (grid.scalar_da, self._mass_local, self._mass),
-            (grid.da, self._mom_local, self._mom),
-        ]
-        if volume is not None:
-            pairs.append((grid.scalar_da, *volume))
-        if accel is not None:
-            pairs.append((grid.da, *accel[1:]))
         for da, loc, glob in pairs:
             glob.zeroEntries()
             da.localToGlobal(loc, glob, addv=PETSc.InsertMode.ADD)

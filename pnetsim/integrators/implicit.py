@@ -218,7 +218,6 @@ class ImplicitIntegrator(ParticleGridStages):
         self._acc_mom, self._acc_mom_local = grid.create_global(), grid.create_local()
         self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
-        self._accel_recorded = False  # whether _solve left an acceleration for G2P
         self.matrix_free = PETSc.Options().getBool(
             MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL[grid.dim]
         )
@@ -479,7 +478,6 @@ class ImplicitIntegrator(ParticleGridStages):
         next step's ā. Collective."""
         self.system.to_grid((v - v_star) / dt, self._acc)
         self.grid.da.globalToLocal(self._acc, self._acc_local)
-        self._accel_recorded = True
 
     def _fill_fractions(self) -> np.ndarray:
         """φ_i = min(1, Σ_q w_iq V⁰_q / Δx^d) per active DOF: the share of node i's cell that
@@ -555,7 +553,6 @@ class ImplicitIntegrator(ParticleGridStages):
 
         Each F₀ iteration is one full SNES solve (``nesting = "solve"``) or one Newton step
         (``"newton"``); its result Φ(v_j) is mixed with earlier ones (``anderson_depth``)."""
-        self._accel_recorded = False
         v_star = self._predict(dt, guess)
         self.potential.begin(
             self.particles, self._material_groups(), dt, v_star, self._held, self._v_light
@@ -647,7 +644,9 @@ class ImplicitIntegrator(ParticleGridStages):
             self._advance(dt / 2, depth + 1, "inertial")
             return
         with log.stage(log.G2P):
-            self._g2p(dt, self._acc_local if self._accel_recorded else None)
+            # a converged solve left the acceleration on the grid (``_record_acceleration``)
+            recorded = self.settings.initial_guess == "previous"
+            self._g2p(dt, self._acc_local if recorded else None)
             self._return_map()
         with log.stage(log.MIGRATION):
             self._check_domain(dt)

@@ -33,8 +33,8 @@ class IncrementalPotential:
         self.grid, self.system, self.energies = grid, system, list(energies)
         # the light nodes' prescribed velocities on the ghosted block (zero elsewhere), set once
         # per step; the trial velocities themselves go through the system's slots
-        self._v = grid.create_global()
-        self._v_local = grid.create_local()
+        self._light_global = grid.create_global()
+        self._light_local = grid.create_local()
         self._cached: np.ndarray | None = None
         self._evaluated_for: np.ndarray | None = None  # the cached x ``psi``, ``P`` belong to
         self._reaction_for: np.ndarray | None = None  # the cached x ``reaction`` belongs to
@@ -62,7 +62,7 @@ class IncrementalPotential:
         """Freeze the step's data: particles (F^n = ``particles.F``), Δt, v*, constraints,
         and the prescribed velocities of the light nodes (``ActiveSystem.to_grid``)."""
         self.p, self.groups, self.dt = particles, groups, dt
-        self.v_star, self.v_light = v_star, v_light
+        self.v_star = v_star
         self.mass = self.system.dof_mass
         self.F = np.empty_like(particles.F)
         self.psi = np.empty(particles.F.shape[0])
@@ -70,9 +70,9 @@ class IncrementalPotential:
         for i, sl in groups:
             self.energies[i].begin(particles.state[sl])
         sys, d = self.system, self.grid.dim
-        sys.to_grid(np.zeros(sys.n_local * d), self._v, v_light)
-        self.grid.da.globalToLocal(self._v, self._v_local)
-        self._light = self._v_local.getArray(readonly=True).reshape(-1, d)
+        sys.to_grid(np.zeros(sys.n_local * d), self._light_global, v_light)
+        self.grid.da.globalToLocal(self._light_global, self._light_local)
+        self._light = self._light_local.getArray(readonly=True).reshape(-1, d)
         self.set_fixed(fixed)
 
     def set_fixed(self, fixed: np.ndarray) -> None:
@@ -199,5 +199,5 @@ class IncrementalPotential:
             self.evaluations["hessian"] += 1
 
     def destroy(self) -> None:
-        for vec in (self._v, self._v_local):
+        for vec in (self._light_global, self._light_local):
             vec.destroy()
