@@ -176,20 +176,17 @@ def particle_data(
     """What the products read per particle, prepared once per Newton matrix. 2D: each
     particle's 9 slots, b_iq = (F^n_q)ᵀ ∇w_iq and C_q = Δt² V⁰_q A_q (``_stencil_2d``), so a
     product reads them instead of recomputing the weights (``bench/assembly_bench.py``), and
-    diag H's particle part on the ``n_slots`` slots, accumulated in the same pass; written into
-    the arrays of ``reuse`` (an earlier result) where their shapes fit. 3D: the inputs as they
-    are: there the 27-node stencil's 0.8 kB per particle made products slower than recomputing
-    it."""
+    diag H's particle part on the ``n_slots`` slots, accumulated in the same pass; the
+    per-particle tables are written into those of ``reuse`` (an earlier result) where the
+    particle count is the same. 3D: the inputs as they are: there the 27-node stencil's 0.8 kB
+    per particle made products slower than recomputing it."""
     if x.shape[1] == 2:
         n = x.shape[0]
         if reuse is not None and len(reuse) == 4 and reuse[0].shape[0] == n:
-            slots, b, C, diag = reuse
+            slots, b, C = reuse[:3]
         else:
             slots, b, C = np.empty((n, 9), np.int32), np.empty((n, 9, 2)), np.empty((n, 4, 4))
-            diag = np.empty((n_slots, 2))
-        if diag.shape[0] != n_slots:
-            diag = np.empty((n_slots, 2))
-        diag[:] = 0.0
+        diag = np.zeros((n_slots, 2))
         _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C, diag)
         return slots, b, C, diag
     return Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot
