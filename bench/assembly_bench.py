@@ -18,21 +18,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
-
-
-def _median_seconds(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pnetsim.assembly.deformation import gather_deformation, scatter_stress
     from pnetsim.assembly.hessian import accumulate_hessian
-    from pnetsim.bench_implicit import elastic_case
+    from pnetsim.bench_implicit import elastic_case, median_seconds
 
     integ, scene, n = elastic_case(args.case, MPI.COMM_SELF)
     dt = scene.integrator.dt
@@ -57,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     n_local, n_global = sys_.n_local * d, sys_.n_nodes * d
     entries = sys_.n_pairs * d * d
 
-    rebuild = _median_seconds(sys_._build_matrix, args.repeat)
+    rebuild = median_seconds(sys_._build_matrix, args.repeat, warmup=False)
 
     # The same entries in both orders: row order (pnetsim) and pair-major.
     pair_slot = np.repeat(np.arange(sys_.run_start.shape[0] - 1), np.diff(sys_.run_start))
@@ -82,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         mat.destroy()
 
     coo = {
-        k: _median_seconds(lambda r=r, c=c: preallocate(r, c), args.repeat)
+        k: median_seconds(lambda r=r, c=c: preallocate(r, c), args.repeat, warmup=False)
         for k, (r, c) in orders.items()
     }
 
@@ -92,27 +82,30 @@ def main(argv: list[str] | None = None) -> int:
     light = rng.standard_normal((sys_.node_slot.shape[0], d))  # the ghosted block
     F = np.empty_like(p.F)
     slot = sys_.node_slot
-    gather = _median_seconds(
+    gather = median_seconds(
         lambda: gather_deformation(
             u, light, slot, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F
         ),
         args.repeat,
+        warmup=False,
     )
     f = np.zeros_like(u)
-    scatter = _median_seconds(
+    scatter = median_seconds(
         lambda: scatter_stress(
             F, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, slot, f
         ),
         args.repeat,
+        warmup=False,
     )
     H = np.zeros((len(p), d * d, d * d))
     H[:, range(d * d), range(d * d)] = 1.0
-    accumulate = _median_seconds(
+    accumulate = median_seconds(
         lambda: accumulate_hessian(
             H, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, sys_.node_slot,
             sys_.pair_local, sys_.run_start, sys_.values,
         ),
         args.repeat,
+        warmup=False,
     )  # fmt: skip
     print(
         f"{args.case}: {n} particles, {sys_.n_nodes} active nodes, {sys_.n_pairs} node pairs, "
@@ -131,12 +124,12 @@ def main(argv: list[str] | None = None) -> int:
         for i, sl in pot.groups:
             H[sl] = pot.energies[i].hessian(pot.F[sl])
         fixed = pot.fixed
-        prepare = _median_seconds(
-            lambda: op.set_particles(H, p.F, p.vol0, dt, p.x, fixed), args.repeat
+        prepare = median_seconds(
+            lambda: op.set_particles(H, p.F, p.vol0, dt, p.x, fixed), args.repeat, warmup=False
         )
         X, Y = sys_.create_vec(), sys_.create_vec()
         X.setRandom()
-        product = _median_seconds(lambda: op.mult(op.mat, X, Y), args.repeat)
+        product = median_seconds(lambda: op.mult(op.mat, X, Y), args.repeat, warmup=False)
         print(f"  operator set-up, per Newton matrix   {prepare * 1e6 / n:8.3f} µs per particle")
         print(f"  operator product H x                 {product * 1e6 / n:8.3f} µs per particle")
     integ.destroy()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,20 +25,11 @@ sys.path.insert(0, str(ROOT / "train"))
 
 from accuracy import material_of  # noqa: E402
 
+from pnetsim.bench_implicit import median_seconds  # noqa: E402
 from pnetsim.nn import load_energy  # noqa: E402
 from pnetsim.nn.torchscript import CLOSED_FORM_MAX_BATCH  # noqa: E402
 
 DEFAULT_MODELS = ("models/snow2d.pt", "models/sand2d.pt", "models/snow3d.pt", "models/sand3d.pt")
-
-
-def _median_us(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e6 * float(np.median(times))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             h = np.zeros((n, 2))
             repeat = max(5, 20000 // n)
             auto, closed = (
-                _median_us(lambda m=method: model.gradient(F, F0, h, method=m), repeat)  # noqa: B023
+                1e6 * median_seconds(lambda m=method: model.gradient(F, F0, h, method=m), repeat)  # noqa: B023
                 for method in ("autograd", "closed")
             )
             print(f"{Path(path).name:<22} {n:>6} {auto:>10.0f} {closed:>10.0f} "

@@ -19,22 +19,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-
-import numpy as np
-
-
-def _median_ms(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from mpi4py import MPI
 
-    from pnetsim.bench_implicit import elastic_case
+    from pnetsim.bench_implicit import elastic_case, median_seconds
 
     integ, scene, n = elastic_case(args.case, MPI.COMM_SELF)
     dt = scene.integrator.dt
@@ -100,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.case}: {n} particles, {integ.system.n_nodes * grid.dim} DOFs, {op} Newton "
           f"matrix, after {args.steps} steps (1 rank, ms, median of {args.repeat})")  # fmt: skip
     for label, fn in parts.items():
-        print(f"  {label:<42} {_median_ms(fn, args.repeat):8.3f}")
+        print(f"  {label:<42} {1e3 * median_seconds(fn, args.repeat):8.3f}")
     integ.destroy()
     grid.destroy()
     return 0

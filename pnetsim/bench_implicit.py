@@ -43,6 +43,7 @@ import json
 import os
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -92,6 +93,19 @@ def _load(path: Path, dt: float, dx_factor: float):
                 body["upper"][-1] += floor - body["lower"][-1]
                 body["lower"][-1] = floor
     return scene_from_dict(data, source=path.read_text(), base_dir=path.parent)
+
+
+def median_seconds(fn, repeat: int, warmup: bool = True) -> float:
+    """The median wall time of ``repeat`` calls of ``fn`` (after one untimed call, unless
+    ``warmup`` is false), for the scripts in ``bench/`` that time parts of a step."""
+    if warmup:
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def elastic_case(case: str, comm):
