@@ -34,12 +34,18 @@ potential, others NN = ψ; ``random``: the architecture of the model the scene n
 default one where it names none) with random weights, for its cost; its F₀ loop says nothing
 about a trained one). ``--set KEY=VALUE``
 overrides an ``[integrator]`` key; ``--set mu_s=F`` sets μ_s = F·μ on every relaxed energy.
+
+``--repeat N`` runs N workers per case, in rounds over the cases, and prints the medians of
+the step times, K and the ratio, with the ratio's range: one worker's explicit step time moves
+by 10–15 % from process to process here (bench/README.md, "Caveat"), so a ratio near 1 needs
+several.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import shutil
@@ -329,6 +335,21 @@ def split_worker_output(stdout: str) -> tuple[dict | None, str]:
     return record, "\n".join(rest).strip("\n")
 
 
+def summarize_runs(runs: list[dict]) -> dict:
+    """One case's worker runs as one record: the run of median K (its iteration counts, stages
+    and memory) with the medians of the step times, K and the ratio over all runs, and the
+    ratio's ``ratio_range`` (min, max). A failed run makes the record that run's. One run is
+    returned as it is, with a range of one value."""
+    failed = [r for r in runs if r["failure"]]
+    if failed:
+        return failed[0] | {"ratio_range": (math.nan, math.nan), "runs": len(runs)}
+    middle = sorted(runs, key=lambda r: r["K"])[(len(runs) - 1) // 2]
+    ratios = [r["speed_ratio"] for r in runs]
+    medians = {k: statistics.median(r[k] for r in runs) for k in ("t_implicit", "t_explicit")}
+    medians |= {k: statistics.median(r[k] for r in runs) for k in ("K", "speed_ratio")}
+    return middle | medians | {"ratio_range": (min(ratios), max(ratios)), "runs": len(runs)}
+
+
 def run_implicit_benchmark(
     cases: tuple[str, ...] = DEFAULT_CASES,
     ranks: int = 1,
@@ -336,17 +357,30 @@ def run_implicit_benchmark(
     energy: str | None = None,
     petsc_args: list[str] | None = None,
     sets: list[str] | None = None,
+    repeat: int = 1,
 ) -> list[dict]:
-    """Run the workers and print the table (and the stage split). Returns the records."""
+    """Run the workers (``repeat`` rounds over ``cases``) and print the table (and the stage
+    split). Returns one record per case (``summarize_runs``)."""
     petsc_args, sets = petsc_args or [], sets or []
-    records = [_launch(case, ranks, steps, energy, sets, petsc_args) for case in cases]
+    if repeat < 1:
+        raise ValueError(f"repeat must be at least 1, got {repeat}")
+    rounds = [  # round after round over the cases: a slow minute hits every case alike
+        [_launch(case, ranks, steps, energy, sets, petsc_args) for case in cases]
+        for _ in range(repeat)
+    ]
+    records = [summarize_runs([rnd[i] for rnd in rounds]) for i in range(len(cases))]
     for r in records:  # e.g. -log_view: before the table, so the table stays last
         if r["solver_output"]:
             print(f"==== {r['case']}: output of the PETSc options ====\n{r['solver_output']}\n")
+    repeated = (
+        f"; {repeat} worker runs per case: median times, K and ratio, the ratio's range in brackets"
+        if repeat > 1
+        else ""
+    )
     print(
         f"implicit vs explicit, {ranks} rank(s); energy {energy or 'as in the scene'}; "
         f"[integrator] {' '.join(sets) or '(defaults)'}; "
-        f"options: {' '.join(petsc_args) or '(defaults)'}"
+        f"options: {' '.join(petsc_args) or '(defaults)'}{repeated}"
     )
     head = (f"{'scene':<14}{'particles':>9}{'dofs':>7}{'steps':>6}{'dt_imp':>8}{'dt_exp':>10}"
             f"{'t_imp ms':>9}{'t_exp ms':>9}{'K':>7}{'ratio':>7}{'fp/st':>6}{'fpmax':>6}"
@@ -366,6 +400,7 @@ def run_implicit_benchmark(
             f"{r['objective_per_newton']:>7.1f}{contraction:>6}{yielding:>5}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"
             f"{r['implicit_cfl']:>9.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
+            + (f"  [{r['ratio_range'][0]:.2f}, {r['ratio_range'][1]:.2f}]" if repeat > 1 else "")
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")

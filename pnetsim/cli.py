@@ -63,6 +63,13 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--ranks", type=int, default=1, help="implicit: MPI ranks per worker")
     bench.add_argument("--steps", type=int, help="implicit: steps timed per scene")
     bench.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="implicit: worker runs per case, in rounds over the cases; prints the medians "
+        "and the ratio's range",
+    )
+    bench.add_argument(
         "--energy",
         help='implicit: "elastic", "condensed" (von Mises), "random" (random weights, for '
         "cost) or a model file for every plastic material",
@@ -172,7 +179,11 @@ def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
         unknown = sorted(set(cases) - set(SCENES))
         if unknown:
             _fail(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(SCENES)}")
-        run_implicit_benchmark(cases, args.ranks, args.steps, args.energy, petsc_args, args.set)
+        if args.repeat < 1:
+            _fail(f"--repeat: expected a positive count, got {args.repeat}")
+        run_implicit_benchmark(
+            cases, args.ranks, args.steps, args.energy, petsc_args, args.set, args.repeat
+        )
         return 0
     if petsc_args:
         _fail(f"bench explicit takes no PETSc options: {' '.join(petsc_args)}")

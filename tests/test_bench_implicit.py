@@ -10,6 +10,7 @@ from pnetsim.bench_implicit import (
     elastic_case,
     random_like,
     split_worker_output,
+    summarize_runs,
 )
 
 
@@ -43,6 +44,31 @@ def test_the_worker_record_is_found_among_what_petsc_options_print():
     assert record == {"K": 3.5}
     assert rest == "  0 SNES Function norm 1.0\n---- PETSc Performance Summary"
     assert split_worker_output("no record here")[0] is None
+
+
+def _run(K, ratio, failure=None, fp=3.5):
+    return {"K": K, "speed_ratio": ratio, "t_implicit": K * 1e-3, "t_explicit": 1e-3,
+            "fixed_point": fp, "failure": failure}  # fmt: skip
+
+
+def test_repeated_runs_give_medians_and_the_ratio_range():
+    """``--repeat``: the medians of the times, K and ratio over the runs, the ratio's range,
+    and the counts of the run of median K."""
+    r = summarize_runs([_run(14.0, 0.90, fp=3.4), _run(12.0, 1.05, fp=3.3), _run(13.0, 0.97)])
+    assert (r["K"], r["speed_ratio"], r["t_explicit"]) == (13.0, 0.97, 1e-3)
+    assert r["t_implicit"] == pytest.approx(13e-3) and r["runs"] == 3
+    assert r["ratio_range"] == (0.90, 1.05)
+    assert r["fixed_point"] == 3.5  # the median-K run's own
+    two = summarize_runs([_run(10.0, 1.2), _run(12.0, 1.0)])
+    assert two["K"] == 11.0 and two["fixed_point"] == 3.5 and two["ratio_range"] == (1.0, 1.2)
+    one = summarize_runs([_run(9.0, 1.1)])
+    assert (one["K"], one["ratio_range"], one["runs"]) == (9.0, (1.1, 1.1), 1)
+
+
+def test_a_failed_run_is_the_repeated_cases_record():
+    failed = _run(float("nan"), float("nan"), failure="step 2: SNES DIVERGED_MAX_IT")
+    r = summarize_runs([_run(12.0, 1.0), failed])
+    assert r["failure"] == failed["failure"] and r["runs"] == 2
 
 
 def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():

@@ -169,6 +169,19 @@ def test_bench_quick_prints_a_row_per_case_with_a_speedup():
     assert pnetsim("bench", "explicit", "--cases", "4d-sand").returncode == 2
 
 
+def test_bench_implicit_repeated_prints_medians_and_the_ratio_range():
+    """Two worker runs of one case: one row, its ratio's range in brackets around the median."""
+    res = pnetsim("bench", "implicit", "--cases", "sand2d_coarse", "--steps", "1", "--repeat", "2")
+    assert res.returncode == 0, res.stderr
+    assert "2 worker runs per case" in res.stdout
+    (row,) = [line for line in res.stdout.splitlines() if line.startswith("sand2d_coarse ")]
+    ratio = float(row.split()[9])
+    low, high = (float(v) for v in row.partition("[")[2].rstrip("]").split(","))
+    assert 0 < low <= ratio <= high
+    res = pnetsim("bench", "implicit", "--repeat", "0")
+    assert res.returncode == 2 and "--repeat" in res.stderr
+
+
 def test_render_and_compare_on_a_real_run(tmp_path):
     out = tmp_path / "r"
     assert pnetsim("run", "runs/elastic2d.toml", "--out", str(out), "--end-time", "0.04",
