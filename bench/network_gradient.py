@@ -6,9 +6,10 @@
 For each PlasticityNet file and batch size N it draws N pairs (F, F₀) near the identity,
 caches F₀'s frame (as the solver's repeated calls find it) and prints the median wall time of
 ``EnergyModel.gradient`` through autograd and in closed form (``pnetsim.nn.derivatives``), and
-their ratio. The closed form has no autograd graph to build, which is most of the cost of a
-small batch; on large ones autograd's fused backward is faster. ``EnergyModel`` switches at
-``CLOSED_FORM_MAX_BATCH``, chosen from this table (docs/models.md, "Cost").
+their ratio. The closed form builds no autograd graph and runs the frame's algebra
+(features, the chain rule through them) compiled, the MLP in torch; ``EnergyModel.gradient``
+takes it for every PlasticityNet file since it measured faster at every size here
+(docs/models.md, "Cost").
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from accuracy import material_of  # noqa: E402
 
 from pnetsim.bench_implicit import median_seconds  # noqa: E402
 from pnetsim.nn import load_energy  # noqa: E402
-from pnetsim.nn.torchscript import CLOSED_FORM_MAX_BATCH  # noqa: E402
 
 DEFAULT_MODELS = ("models/snow2d.pt", "models/sand2d.pt", "models/snow3d.pt", "models/sand3d.pt")
 
@@ -38,8 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="50,200,500,1000,2000,5000,13000")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"EnergyModel.gradient, median wall time in us; closed form up to N = "
-          f"{CLOSED_FORM_MAX_BATCH} (2D, 3D)")  # fmt: skip
+    print("EnergyModel.gradient, median wall time in us (method='auto' takes the closed form)")
     print(f"{'model':<22} {'N':>6} {'autograd':>10} {'closed':>10} {'ratio':>6}")
     for path in args.models:
         material, meta = material_of(path)

@@ -17,7 +17,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba as nb
+import numpy as np
 import torch
+
+from pnetsim.nn.network import feature_count
 
 #: Flat indices (3a + b) of A's entries used by the 3D features (network.PlasticityNet.features).
 _DIAG = (0, 4, 8)
@@ -171,13 +175,19 @@ def _feature_derivatives(A: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor
 class NetworkParts:
     """What the closed forms read from a PlasticityNet module, read once: attribute access on
     a TorchScript module costs microseconds, which a call on a few hundred particles feels.
-    The weights are the module's own tensors (no copy)."""
+    The weights are the module's own tensors (no copy); ``l_center`` … ``h_half`` are the
+    scalings of ``PlasticityNet.features`` (log-stretches, hardening columns)."""
 
     linears: list[tuple[torch.Tensor, torch.Tensor]]
     activation: str
     box: float
     energy_scale: float
     features: Callable
+    l_center: float
+    l_half: float
+    h_index: np.ndarray
+    h_center: np.ndarray
+    h_half: np.ndarray
 
 
 def network_parts(module) -> NetworkParts:
@@ -189,7 +199,133 @@ def network_parts(module) -> NetworkParts:
         box=float(module.box),
         energy_scale=float(module.energy_scale),
         features=module.features,
+        l_center=float(module.l_center),
+        l_half=float(module.l_half),
+        h_index=module.h_index.numpy().astype(np.int64),
+        h_center=module.h_center.numpy().astype(np.float64),
+        h_half=module.h_half.numpy().astype(np.float64),
     )
+
+
+@nb.njit(cache=True)
+def _features_2d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center, h_half, x):
+    """2D ``PlasticityNet.features`` into x (n, 6 + k): A = ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box
+    row-major, then (l₀ − l_c)/l_h and the scaled hardening columns (one pass, no batched 2×2
+    products: torch's cost 0.1 µs per particle and op)."""
+    for q in range(F.shape[0]):
+        for a in range(2):
+            for b in range(2):
+                acc = 0.0
+                for i in range(2):
+                    acc += U0[q, i, a] * (F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b])
+                x[q, 2 * a + b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+        for a in range(2):
+            x[q, 4 + a] = (l0[q, a] - l_center) / l_half
+        for k in range(h_index.shape[0]):
+            x[q, 6 + k] = (h[q, h_index[k]] - h_center[k]) / h_half[k]
+
+
+@nb.njit(cache=True)
+def _features_3d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center, h_half, x):
+    """3D ``PlasticityNet.features`` into x (n, 23 + k): A's diagonal, the quadratic sign
+    invariants pa², pb², pa·pb and the 8 triples of pa = (A01, A12, A02), pb = (A10, A21, A20),
+    then (l₀ − l_c)/l_h and the scaled hardening columns."""
+    A = np.empty((3, 3))
+    pa, pb = np.empty(3), np.empty(3)
+    for q in range(F.shape[0]):
+        _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A)
+        for i in range(3):
+            x[q, i] = A[i, i]
+        pa[0], pa[1], pa[2] = A[0, 1], A[1, 2], A[0, 2]
+        pb[0], pb[1], pb[2] = A[1, 0], A[2, 1], A[2, 0]
+        for i in range(3):
+            x[q, 3 + i] = pa[i] * pa[i]
+            x[q, 6 + i] = pb[i] * pb[i]
+            x[q, 9 + i] = pa[i] * pb[i]
+        for t in range(8):  # bit 2 − i of t picks pb over pa for factor i
+            x0 = pb[0] if (t >> 2) & 1 else pa[0]
+            x1 = pb[1] if (t >> 1) & 1 else pa[1]
+            x2 = pb[2] if t & 1 else pa[2]
+            x[q, 12 + t] = x0 * x1 * x2
+        for a in range(3):
+            x[q, 20 + a] = (l0[q, a] - l_center) / l_half
+        for k in range(h_index.shape[0]):
+            x[q, 23 + k] = (h[q, h_index[k]] - h_center[k]) / h_half[k]
+
+
+@nb.njit(cache=True, inline="always")
+def _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A):
+    """A ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box of particle q."""
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for i in range(3):
+                fv = F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b] + F[q, i, 2] * V0[q, 2, b]
+                acc += U0[q, i, a] * fv
+            A[a, b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+
+
+@nb.njit(cache=True)
+def _stress_3d(F, U0, l0, V0, inv_box, gx, scale, P):
+    """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ, ∂y/∂A through the features' Jacobian at A (the chain rule
+    of ``_features_3d``, written out)."""
+    A, G = np.empty((3, 3)), np.empty((3, 3))
+    pa, pb, da, db = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    ia, ja = (0, 1, 0), (1, 2, 2)  # pa_i = A[ia_i, ja_i], pb_i = A[ja_i, ia_i]
+    for q in range(F.shape[0]):
+        _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A)
+        for i in range(3):
+            pa[i], pb[i] = A[ia[i], ja[i]], A[ja[i], ia[i]]
+            da[i] = 2.0 * pa[i] * gx[q, 3 + i] + pb[i] * gx[q, 9 + i]
+            db[i] = 2.0 * pb[i] * gx[q, 6 + i] + pa[i] * gx[q, 9 + i]
+        for t in range(8):
+            s0, s1, s2 = (t >> 2) & 1, (t >> 1) & 1, t & 1
+            x0 = pb[0] if s0 else pa[0]
+            x1 = pb[1] if s1 else pa[1]
+            x2 = pb[2] if s2 else pa[2]
+            g = gx[q, 12 + t]
+            if s0:
+                db[0] += g * x1 * x2
+            else:
+                da[0] += g * x1 * x2
+            if s1:
+                db[1] += g * x0 * x2
+            else:
+                da[1] += g * x0 * x2
+            if s2:
+                db[2] += g * x0 * x1
+            else:
+                da[2] += g * x0 * x1
+        for i in range(3):
+            G[i, i] = gx[q, i]
+            G[ia[i], ja[i]], G[ja[i], ia[i]] = da[i], db[i]
+        for b in range(3):
+            sb = np.exp(l0[q, b])
+            for a in range(3):
+                G[a, b] /= sb
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for a in range(3):
+                    acc += U0[q, i, a] * (
+                        G[a, 0] * V0[q, j, 0] + G[a, 1] * V0[q, j, 1] + G[a, 2] * V0[q, j, 2]
+                    )
+                P[q, i, j] = scale * acc
+
+
+@nb.njit(cache=True)
+def _stress_2d(gx, U0, l0, V0, scale, P):
+    """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ from the MLP's input gradient gx (its first 4 columns)."""
+    for q in range(gx.shape[0]):
+        g00 = gx[q, 0] / np.exp(l0[q, 0])
+        g01 = gx[q, 1] / np.exp(l0[q, 1])
+        g10 = gx[q, 2] / np.exp(l0[q, 0])
+        g11 = gx[q, 3] / np.exp(l0[q, 1])
+        for i in range(2):
+            r0 = U0[q, i, 0] * g00 + U0[q, i, 1] * g10
+            r1 = U0[q, i, 0] * g01 + U0[q, i, 1] * g11
+            for j in range(2):
+                P[q, i, j] = scale * (r0 * V0[q, j, 0] + r1 * V0[q, j, 1])
 
 
 def _relative_stretch(F: torch.Tensor, frame: tuple, box: float) -> torch.Tensor:
@@ -203,18 +339,22 @@ def plasticitynet_gradient(
     net: NetworkParts, F: torch.Tensor, frame: tuple, h: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(NN (n,), ∂NN/∂F (n, d, d)) of a PlasticityNet (its ``network_parts``) at F."""
-    U0, l0, V0 = frame
     n, d = F.shape[0], F.shape[-1]
     box, scale = net.box, net.energy_scale
+    U, L, V = (np.ascontiguousarray(t.numpy()) for t in frame)
+    Fa, ha = np.ascontiguousarray(F.numpy()), np.ascontiguousarray(h.numpy())
+    x = np.empty((n, feature_count(d) + d + net.h_index.shape[0]))
+    features = _features_2d if d == 2 else _features_3d
+    scaling = (net.l_center, net.l_half, ha, net.h_index, net.h_center, net.h_half)
+    features(Fa, U, L, V, 1.0 / box, *scaling, x)
     with torch.no_grad():
-        y, gx = mlp_input_gradient(net.linears, net.activation, net.features(F, U0, l0, V0, h))
-        if d == 2:
-            gA = gx[:, :4]
-        else:
-            Jf = _feature_jacobian(_relative_stretch(F, frame, box))
-            gA = torch.bmm(gx[:, None, :20], Jf)[:, 0]
-        gA = gA.reshape(n, d, d) / torch.exp(l0)[:, None, :]
-        return scale * box * y, scale * (U0 @ gA @ V0.transpose(-1, -2))
+        y, gx = mlp_input_gradient(net.linears, net.activation, torch.from_numpy(x))
+    gx, P = np.ascontiguousarray(gx.numpy()), np.empty((n, d, d))
+    if d == 2:
+        _stress_2d(gx, U, L, V, scale, P)
+    else:
+        _stress_3d(Fa, U, L, V, 1.0 / box, gx, scale, P)
+    return scale * box * y, torch.from_numpy(P)
 
 
 def plasticitynet_hessian(

@@ -87,11 +87,6 @@ def compiled_frame(F0: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Te
 
 #: How ``EnergyModel.gradient`` differentiates the network.
 GradientMethod = Literal["auto", "autograd", "closed"]
-#: The largest batch (per dimension) whose gradient ``"auto"`` takes in closed form. Measured
-#: (``bench/network_gradient.py``, docs/models.md "Cost"): in 2D the closed form took 0.5–0.8
-#: of autograd's time up to 1000 particles and the same within noise above; in 3D, where the
-#: features' Jacobian is a scatter, 0.5–0.9 up to 300 and 1.1–1.8 from 1000 on.
-CLOSED_FORM_MAX_BATCH = {2: math.inf, 3: 400}
 
 
 @dataclass
@@ -183,18 +178,17 @@ class EnergyModel:
         """NN (N,) and P = ∂NN/∂F (N, d, d), E-rescaled.
 
         ``method``: ``"closed"``, the closed form of ``pnetsim.nn.derivatives`` (PlasticityNet
-        files only: no autograd graph to build, which is most of a small batch's cost);
-        ``"autograd"``, backward through the module; ``"auto"``, the closed form for a
-        PlasticityNet batch of at most ``CLOSED_FORM_MAX_BATCH[d]`` particles, else autograd
-        (``bench/network_gradient.py``)."""
+        files only: no autograd graph, the frame's algebra compiled); ``"autograd"``, backward
+        through the module; ``"auto"``, the closed form where the file is a PlasticityNet (it
+        took 0.12–0.72 of autograd's time from 100 to 13 000 particles in 2D and 3D,
+        ``bench/network_gradient.py``), else autograd."""
         n = self._check(F, F0, h)
         if n == 0:
             return np.zeros(0), np.zeros((0, self.dim, self.dim))
         if method == "closed" and self.closed_form is None:
             raise ValueError(f"{self.path}: no closed-form gradient (not a PlasticityNet)")
         if method == "auto":
-            small = n <= CLOSED_FORM_MAX_BATCH[self.dim]
-            method = "closed" if small and self.closed_form is not None else "autograd"
+            method = "closed" if self.closed_form is not None else "autograd"
         if method == "closed":
             fr = self._frame_of(F0)
             psi, P = plasticitynet_gradient(self.closed_form, _t(F), fr, _t(self._clamped(h)))

@@ -243,10 +243,12 @@ def test_closed_form_hessian_equals_double_backward(tmp_path, dim, activation):
     )
 
 
+@pytest.mark.parametrize("material", [snow, metal])
 @pytest.mark.parametrize("activation", ["softplus", "tanh", "silu"])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_closed_form_gradient_equals_backward(tmp_path, dim, activation):
-    m = snow(dim)
+def test_closed_form_gradient_equals_backward(tmp_path, dim, activation, material):
+    """With and without hardening inputs (Cam-Clay's log J_p; none for perfect von Mises)."""
+    m = material(dim)
     model = load_energy(random_energy(m, tmp_path / "m.pt", seed=4, activation=activation), m)
     F, F0, h = batch(dim, 50, np.random.default_rng(5))
     psi, P = model.gradient(F, F0, h, method="closed")
@@ -254,7 +256,7 @@ def test_closed_form_gradient_equals_backward(tmp_path, dim, activation):
     np.testing.assert_allclose(psi, psi_ad, rtol=0, atol=1e-13 * np.abs(psi_ad).max())
     np.testing.assert_allclose(P, P_ad, rtol=0, atol=1e-12 * np.abs(P_ad).max())
     assert not np.allclose(P, 0.0)
-    # "auto" (the default) takes the closed form on a batch this small
+    # "auto" (the default) takes the closed form for a PlasticityNet file
     np.testing.assert_array_equal(model.gradient(F, F0, h)[1], P)
 
 
