@@ -117,8 +117,6 @@ class ActiveSystem:
         self._index = grid.create_global(scalar=True)
         self._index_local = grid.create_local(scalar=True)
         self._mass_local = grid.create_local(scalar=True)
-        self._fixed = grid.create_global(scalar=False)
-        self._fixed_local = grid.create_local(scalar=False)
         ghost = grid.ghosted
         self.strides = block_strides(ghost.shape_czyx)
         self.origin = np.asarray(ghost.start, np.int64)
@@ -254,13 +252,9 @@ class ActiveSystem:
         out.reshape(-1, self.dim)[:] = g[self.owned_nodes]
 
     def slot_fixed(self, fixed_owned: np.ndarray) -> np.ndarray:
-        """Per-slot constraint flags ``(slots, d)`` from flags on the owned active nodes."""
-        f = self._fixed.getArray().reshape(-1, self.dim)
-        f[:] = 0.0
-        f[self.owned_nodes] = fixed_owned
-        self.grid.da.globalToLocal(self._fixed, self._fixed_local)
-        flags = self._fixed_local.getArray(readonly=True).reshape(-1, self.dim)
-        return flags[self.node_slot >= 0] > 0.5
+        """Per-slot constraint flags ``(slots, d)`` from flags on the owned active nodes
+        (through the slot exchange: O(slots), not O(grid nodes)). Collective."""
+        return self.slots().to_slots(np.asarray(fixed_owned, np.float64).ravel()) > 0.5
 
     # --------------------------------------------------------------------------- matrix
     def assemble(
@@ -304,13 +298,7 @@ class ActiveSystem:
         self.mat.assemble()
 
     def destroy(self) -> None:
-        for obj in (
-            self._index,
-            self._index_local,
-            self._mass_local,
-            self._fixed,
-            self._fixed_local,
-        ):
+        for obj in (self._index, self._index_local, self._mass_local):
             obj.destroy()
         if self.mat is not None:
             self.mat.destroy()
