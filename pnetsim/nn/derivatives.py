@@ -207,6 +207,29 @@ def network_parts(module) -> NetworkParts:
     )
 
 
+@nb.njit(cache=True, inline="always")
+def _scaled_inputs(q, col, l0, l_center, l_half, h, h_index, h_center, h_half, x):
+    """x[q, col:] ← (l₀ − l_c)/l_h, then the hardening columns (h − h_c)/h_h: the inputs after
+    the stretch features."""
+    d = l0.shape[1]
+    for a in range(d):
+        x[q, col + a] = (l0[q, a] - l_center) / l_half
+    for k in range(h_index.shape[0]):
+        x[q, col + d + k] = (h[q, h_index[k]] - h_center[k]) / h_half[k]
+
+
+@nb.njit(cache=True, inline="always")
+def _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A):
+    """A ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box of particle q."""
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for i in range(3):
+                fv = F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b] + F[q, i, 2] * V0[q, 2, b]
+                acc += U0[q, i, a] * fv
+            A[a, b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+
+
 @nb.njit(cache=True)
 def _features_2d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center, h_half, x):
     """2D ``PlasticityNet.features`` into x (n, 6 + k): A = ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box
@@ -219,10 +242,7 @@ def _features_2d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center,
                 for i in range(2):
                     acc += U0[q, i, a] * (F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b])
                 x[q, 2 * a + b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
-        for a in range(2):
-            x[q, 4 + a] = (l0[q, a] - l_center) / l_half
-        for k in range(h_index.shape[0]):
-            x[q, 6 + k] = (h[q, h_index[k]] - h_center[k]) / h_half[k]
+        _scaled_inputs(q, 4, l0, l_center, l_half, h, h_index, h_center, h_half, x)
 
 
 @nb.njit(cache=True)
@@ -247,22 +267,7 @@ def _features_3d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center,
             x1 = pb[1] if (t >> 1) & 1 else pa[1]
             x2 = pb[2] if t & 1 else pa[2]
             x[q, 12 + t] = x0 * x1 * x2
-        for a in range(3):
-            x[q, 20 + a] = (l0[q, a] - l_center) / l_half
-        for k in range(h_index.shape[0]):
-            x[q, 23 + k] = (h[q, h_index[k]] - h_center[k]) / h_half[k]
-
-
-@nb.njit(cache=True, inline="always")
-def _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A):
-    """A ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box of particle q."""
-    for a in range(3):
-        for b in range(3):
-            acc = 0.0
-            for i in range(3):
-                fv = F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b] + F[q, i, 2] * V0[q, 2, b]
-                acc += U0[q, i, a] * fv
-            A[a, b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+        _scaled_inputs(q, 20, l0, l_center, l_half, h, h_index, h_center, h_half, x)
 
 
 @nb.njit(cache=True)
@@ -317,10 +322,8 @@ def _stress_3d(F, U0, l0, V0, inv_box, gx, scale, P):
 def _stress_2d(gx, U0, l0, V0, scale, P):
     """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ from the MLP's input gradient gx (its first 4 columns)."""
     for q in range(gx.shape[0]):
-        g00 = gx[q, 0] / np.exp(l0[q, 0])
-        g01 = gx[q, 1] / np.exp(l0[q, 1])
-        g10 = gx[q, 2] / np.exp(l0[q, 0])
-        g11 = gx[q, 3] / np.exp(l0[q, 1])
+        s0, s1 = np.exp(l0[q, 0]), np.exp(l0[q, 1])
+        g00, g01, g10, g11 = gx[q, 0] / s0, gx[q, 1] / s1, gx[q, 2] / s0, gx[q, 3] / s1
         for i in range(2):
             r0 = U0[q, i, 0] * g00 + U0[q, i, 1] * g10
             r1 = U0[q, i, 0] * g01 + U0[q, i, 1] * g11
