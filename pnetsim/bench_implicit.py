@@ -18,7 +18,9 @@ blocks, work arrays: kB/p), and the wall-time split by stage; ``mat``: how often
 its pattern were rebuilt in the timed steps (each time the active set changed; 0 matrix-free,
 where nothing is assembled); ``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton
 matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG;
-``-pnetsim_matrix_free``).
+``-pnetsim_matrix_free``). A case whose integrator warned that its F₀ tolerance allows a strain
+error above a material's yield strain (its result is then not faithful: runs/experiments,
+metal2d_stiff) gets the warning printed under the table.
 Extra cases: ``sand2d_coarse`` and ``sand2d_fine`` (Δx doubled and halved, 10 steps: KSP
 iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the
 2-rank speedup),
@@ -289,6 +291,7 @@ def _worker(
                     "rebuilds": implicit.system.rebuilds - rebuilds0,
                     "stages": stages,
                     "failure": failure,
+                    "warning": implicit.tolerance_warning,
                     "bytes_per_particle": memory,
                     "peak_rss_bytes": peak,
                 }
@@ -404,6 +407,8 @@ def run_implicit_benchmark(
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")
+        if r.get("warning"):  # the step's solution is not faithful (docs/scenes.md, tolerance)
+            print(f"  {r['case']} warned: {r['warning']}")
     print("\nwall ms per implicit step by stage (nested stages count in their parents):")
     for r in records:
         split = ", ".join(

@@ -71,6 +71,28 @@ def test_a_failed_run_is_the_repeated_cases_record():
     assert r["failure"] == failed["failure"] and r["runs"] == 2
 
 
+def test_the_table_names_a_run_that_warned_it_is_not_faithful(monkeypatch, capsys):
+    """A worker whose integrator warned (the F₀ tolerance above a yield strain) gets the
+    warning printed under the table, next to its K."""
+    import pnetsim.bench_implicit as bench
+
+    record = _run(110.0, 212.0) | {
+        "case": "metal2d_stiff", "steps": 1, "particles": 10, "dofs": 20, "dt_implicit": 1e-2,
+        "dt_explicit": 4e-7, "fixed_point_max": 6, "newton_per_solve": 1.0,
+        "ksp_per_newton": 6.5, "objective_per_newton": 2.0, "contraction": 0.67,
+        "yielding": 1.0, "cutbacks": 0, "bytes_per_particle": 3e3, "rebuilds": 1,
+        "implicit_cfl": 9.4e3, "matrix_free": False, "stages": {}, "solver_output": "",
+        "warning": "step 1: the F0 tolerance (0.005 x 2.1 m/s) allows a strain error of 0.027",
+    }  # fmt: skip
+    monkeypatch.setattr(bench, "_launch", lambda *args: dict(record))
+    bench.run_implicit_benchmark(("metal2d_stiff",))
+    out = capsys.readouterr().out
+    assert "  metal2d_stiff warned: step 1: the F0 tolerance (0.005 x 2.1 m/s)" in out
+    record["warning"] = None
+    bench.run_implicit_benchmark(("metal2d_stiff",))
+    assert "warned" not in capsys.readouterr().out
+
+
 def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
     """``elastic_case`` (bench/step_parts.py, bench/assembly_bench.py): the case's scene at
     its implicit Δt, every plastic material relaxed around NN = ψ, no network loaded."""

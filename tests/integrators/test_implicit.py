@@ -919,6 +919,9 @@ def test_a_tolerance_looser_than_the_yield_strain_is_a_warning(E, warns, capfd):
     assert err.count("WARNING") == int(warns)
     if warns:
         assert "material 'metal'" in err and "yield strain" in err and "step 1" in err
+        assert f"pnetsim: WARNING: {imp.tolerance_warning}" in err  # kept for the bench
+    else:
+        assert imp.tolerance_warning is None
     imp.destroy()
     scene, sand = build(_column(), comm=MPI.COMM_SELF)
     sand.step(scene.integrator.dt)
