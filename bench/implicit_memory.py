@@ -85,8 +85,8 @@ def stages(case: str) -> int:
     from pnetsim.sampling import sample_particles
     from pnetsim.simulation import grid_for_scene
 
-    path, dt, _, _, dx_factor = SCENES[case]
-    scene = _load(ROOT / path, dt, dx_factor)
+    c = SCENES[case]
+    scene = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
     scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
     rows: list[tuple[str, float, float]] = []
 
@@ -116,7 +116,7 @@ def stages(case: str) -> int:
     ActiveSystem._build_matrix = marked_build
     integ.potential.hessian = marked_hessian
     try:
-        integ.step(dt)
+        integ.step(c.dt)
     finally:
         ActiveSystem._build_matrix = build
     mark("first step (solved)")

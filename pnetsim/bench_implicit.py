@@ -27,8 +27,10 @@ iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` 
 ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
 of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
 memory against particle count,
-``bench/implicit_memory.py``), ``snow3d``, ``metal3d`` and ``metal2d`` (``runs/metal2d.toml``,
-E = 1e7, at Δt = 1e-3). The JSON record also has the peak resident set summed over ranks.
+``bench/implicit_memory.py``), ``snow3d``, ``metal3d``, ``metal2d`` (``runs/metal2d.toml``,
+E = 1e7, at Δt = 1e-3) and ``metal2d_e3``/``metal2d_e10`` (its E and yield stress × 3 and × 10:
+c Δt / Δx 51 and 94, around the end of the 2D matrix-free default). The JSON record also has
+the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
 plastic material's energy (``condensed``: von Mises materials get their exact one-step
@@ -57,37 +59,59 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Scene file, implicit Δt, implicit steps timed (after one warm-up step), explicit steps,
-#: and a factor on the scene's Δx (``sand2d_coarse``, ``sand2d_fine``: the KSP iterations at
-#: three resolutions; ``sand2d_fine``'s c Δt / Δx = 7.5 also tests the 2D matrix-free default).
+
+
+class BenchCase(NamedTuple):
+    """A bench case: scene file, implicit Δt, implicit steps timed (after one warm-up step),
+    explicit steps, a factor on the scene's Δx (``sand2d_coarse``, ``sand2d_fine``: the KSP
+    iterations at three resolutions) and one on every material's E and yield stress
+    (``metal2d_e3``, ``metal2d_e10``: the same yield strain at a higher implicit CFL number,
+    where the 2D matrix-free default ends)."""
+
+    path: str
+    dt: float
+    steps: int
+    explicit_steps: int
+    dx_factor: float = 1.0
+    stiffness: float = 1.0
+
+
 SCENES = {
-    "sand2d": ("runs/sand2d.toml", 1e-3, 40, 200, 1.0),
-    "snow2d": ("runs/snow2d.toml", 1e-3, 40, 200, 1.0),
-    "snow2d_impact": ("runs/snow2d.toml", 1e-3, 100, 200, 1.0),
-    "metal2d_stiff": ("runs/metal2d_stiff.toml", 1e-2, 10, 200, 1.0),
-    "metal2d": ("runs/metal2d.toml", 1e-3, 20, 200, 1.0),
-    "sand2d_coarse": ("runs/sand2d.toml", 1e-3, 40, 200, 2.0),
-    "sand2d_fine": ("runs/sand2d.toml", 1e-3, 10, 50, 0.5),
-    "sand3d": ("runs/sand3d.toml", 1e-3, 5, 20, 1.0),
-    "sand3d_medium": ("runs/sand3d.toml", 1e-3, 2, 5, 0.8),
-    "sand3d_fine": ("runs/sand3d.toml", 1e-3, 2, 5, 0.5),
-    "snow3d": ("runs/snow3d.toml", 1e-3, 5, 20, 1.0),
-    "metal3d": ("runs/metal3d.toml", 1e-3, 5, 20, 1.0),
+    "sand2d": BenchCase("runs/sand2d.toml", 1e-3, 40, 200),
+    "snow2d": BenchCase("runs/snow2d.toml", 1e-3, 40, 200),
+    "snow2d_impact": BenchCase("runs/snow2d.toml", 1e-3, 100, 200),
+    "metal2d_stiff": BenchCase("runs/metal2d_stiff.toml", 1e-2, 10, 200),
+    "metal2d": BenchCase("runs/metal2d.toml", 1e-3, 20, 200),
+    "metal2d_e3": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=3.0),
+    "metal2d_e10": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=10.0),
+    "sand2d_coarse": BenchCase("runs/sand2d.toml", 1e-3, 40, 200, dx_factor=2.0),
+    "sand2d_fine": BenchCase("runs/sand2d.toml", 1e-3, 10, 50, dx_factor=0.5),
+    "sand3d": BenchCase("runs/sand3d.toml", 1e-3, 5, 20),
+    "sand3d_medium": BenchCase("runs/sand3d.toml", 1e-3, 2, 5, dx_factor=0.8),
+    "sand3d_fine": BenchCase("runs/sand3d.toml", 1e-3, 2, 5, dx_factor=0.5),
+    "snow3d": BenchCase("runs/snow3d.toml", 1e-3, 5, 20),
+    "metal3d": BenchCase("runs/metal3d.toml", 1e-3, 5, 20),
 }
 DEFAULT_CASES = ("sand2d", "snow2d", "metal2d_stiff")
 
 
-def _load(path: Path, dt: float, dx_factor: float):
+def _load(path: Path, dt: float, dx_factor: float, stiffness: float = 1.0):
     """The scene at the implicit Δt, on a grid ``dx_factor`` times coarser (bodies kept clear
-    of a thicker wall layer; a body resting on the floor stays on it)."""
+    of a thicker wall layer; a body resting on the floor stays on it), every material's E and
+    yield stress times ``stiffness`` (the yield strain kept, so a trained model rescales)."""
     import tomllib
 
     from pnetsim.config import scene_from_dict
 
     data = tomllib.loads(path.read_text())
     data["integrator"].update(type="implicit", dt=dt)
+    for material in data["materials"].values():
+        for key in ("E", "yield_stress"):
+            if key in material:
+                material[key] *= stiffness
     if dx_factor != 1.0:
         dom = data["domain"]
         old_floor = dom.get("wall_cells", 3) * dom["dx"]
@@ -129,8 +153,8 @@ def elastic_case(case: str, comm):
     from pnetsim.sampling import sample_particles
     from pnetsim.simulation import grid_for_scene
 
-    path, dt, _, _, dx_factor = SCENES[case]
-    scene = _load(ROOT / path, dt, dx_factor)
+    c = SCENES[case]
+    scene = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
     scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
     grid = grid_for_scene(scene, comm)
     particles, n = sample_particles(scene, grid)
@@ -182,9 +206,9 @@ def _worker(
     from pnetsim.sampling import sample_particles
     from pnetsim.simulation import grid_for_scene
 
-    path, dt_implicit, n_implicit, n_explicit, dx_factor = SCENES[case]
-    n_implicit = steps or n_implicit
-    scene = _load(ROOT / path, dt_implicit, dx_factor)
+    c = SCENES[case]
+    dt_implicit, n_implicit, n_explicit = c.dt, steps or c.steps, c.explicit_steps
+    scene = _load(ROOT / c.path, dt_implicit, c.dx_factor, c.stiffness)
     mu_s_factor = [float(p.partition("=")[2]) for p in sets if p.startswith("mu_s=")]
     sets = [p for p in sets if not p.startswith("mu_s=")]
     scene = replace(

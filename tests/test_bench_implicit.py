@@ -16,10 +16,22 @@ from pnetsim.bench_implicit import (
 
 @pytest.mark.parametrize("case", sorted(SCENES))
 def test_every_case_builds_its_scene(case):
-    path, dt, n_implicit, n_explicit, dx_factor = SCENES[case]
-    scene = _load(ROOT / path, dt, dx_factor)
-    assert scene.integrator.type == "implicit" and scene.integrator.dt == dt
-    assert n_implicit > 0 and n_explicit > 0
+    c = SCENES[case]
+    scene = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
+    assert scene.integrator.type == "implicit" and scene.integrator.dt == c.dt
+    assert c.steps > 0 and c.explicit_steps > 0
+
+
+def test_a_stiffened_case_scales_E_and_the_yield_stress_alike():
+    """metal2d_e10: every material ten times as stiff, the metal's yield strain unchanged."""
+    base = _load(ROOT / "runs/metal2d.toml", 1e-3, 1.0)
+    c = SCENES["metal2d_e10"]
+    stiff = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
+    for name in base.material_names:
+        a, b = base.materials[name], stiff.materials[name]
+        assert b.E == pytest.approx(10.0 * a.E) and b.nu == a.nu
+        if a.yield_strain() is not None:
+            assert b.yield_strain() == pytest.approx(a.yield_strain())
 
 
 @pytest.mark.parametrize("dx_factor", [0.5, 0.8, 2.0])
@@ -99,7 +111,7 @@ def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
     from mpi4py import MPI
 
     integ, scene, n = elastic_case("snow2d", MPI.COMM_SELF)
-    assert scene.integrator.dt == SCENES["snow2d"][1] and n == len(integ.particles)
+    assert scene.integrator.dt == SCENES["snow2d"].dt and n == len(integ.particles)
     assert all(e.relaxed and e.network is None for e in integ.energies)
     integ.destroy()
     integ.grid.destroy()
@@ -113,8 +125,8 @@ def test_a_random_network_has_the_architecture_the_scene_ships(case):
     from pnetsim.nn import load_energy
     from pnetsim.nn.torchscript import DEFAULT_HIDDEN
 
-    path, dt, _, _, dx_factor = SCENES[case]
-    scene = _load(ROOT / path, dt, dx_factor)
+    c = SCENES[case]
+    scene = _load(ROOT / c.path, c.dt, c.dx_factor)
     (name,) = [n for n in scene.material_names if scene.materials[n].is_plastic]
     model, config = scene.materials[name], scene.energies.get(name, EnergyConfig())
     arch = load_energy(random_like(model, config), model).metadata["architecture"]

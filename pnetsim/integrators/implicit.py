@@ -82,14 +82,16 @@ LAG_OPTION = "pnetsim_jacobian_per_step"
 MATRIX_FREE_OPTION = "pnetsim_matrix_free"
 #: Its default, per dimension: matrix-free where the implicit CFL number c Δt / Δx of the
 #: scene's stiffest material is at most this. The mass then dominates the Newton matrix, and
-#: Jacobi-CG needs a few more iterations than GAMG, each the cost of a ∇E evaluation, where
+#: Jacobi-CG needs more iterations than GAMG, each the cost of a ∇E evaluation, where
 #: assembling costs O(3^{2d}) per particle and GAMG a set-up per step: ×3 more in 3D.
-#: Measured (bench/README.md, "Where it stands now"): 2D sand2d (3.8), snow2d (5.05) and
-#: sand2d_fine (7.5) faster matrix-free, metal2d (30) as fast, metal2d_stiff (9.4e3) fails
-#: at the F₀ loop's cap; 3D sand3d (0.94), snow3d (2.5) and metal3d (9.3) faster. (snow2d
-#: was slower matrix-free until the F₀ loop's Anderson mixing weighed nodes by mass: it hit
-#: the loop's cap.)
-MATRIX_FREE_CFL = {2: 10.0, 3: 13.5}
+#: Measured (bench/README.md, "Where it stands now"; ``pnetsim bench implicit --repeat 3
+#: -pnetsim_matrix_free true|false``): 2D sand2d (3.8), snow2d (5.05), sand2d_fine (7.5),
+#: metal2d (30: 184 → 149 ms per step) and metal2d_e3 (51: 197 → 171) faster matrix-free,
+#: metal2d_e10 (94: 221 → 332) slower, metal2d_stiff (9.4e3) fails at the F₀ loop's cap, so
+#: the crossover is near 60 and 50 leaves a margin; 3D sand3d (0.94), snow3d (2.5) and metal3d
+#: (9.3) faster. (snow2d was slower matrix-free until the F₀ loop's Anderson mixing weighed
+#: nodes by mass: it hit the loop's cap.)
+MATRIX_FREE_CFL = {2: 50.0, 3: 13.5}
 #: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
 MATRIX_FREE_PCS = ("jacobi", "none")
 #: The norm Jacobi-CG on the operator stops on (``-ksp_norm_type`` wins; another
