@@ -29,7 +29,8 @@ of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 
 memory against particle count,
 ``bench/implicit_memory.py``), ``snow3d``, ``metal3d``, ``metal2d`` (``runs/metal2d.toml``,
 E = 1e7, at Δt = 1e-3) and ``metal2d_e3``/``metal2d_e10`` (its E and yield stress × 3 and × 10:
-c Δt / Δx 51 and 94, around the end of the 2D matrix-free default). The JSON record also has
+c Δt / Δx 51 and 94, around the end of the 2D matrix-free default), ``metal3d_e10`` and
+``metal3d_e100`` (metal3d's × 10 and × 100: 29 and 93, the 3D one). The JSON record also has
 the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
@@ -68,8 +69,8 @@ class BenchCase(NamedTuple):
     """A bench case: scene file, implicit Δt, implicit steps timed (after one warm-up step),
     explicit steps, a factor on the scene's Δx (``sand2d_coarse``, ``sand2d_fine``: the KSP
     iterations at three resolutions) and one on every material's E and yield stress
-    (``metal2d_e3``, ``metal2d_e10``: the same yield strain at a higher implicit CFL number,
-    where the 2D matrix-free default ends)."""
+    (``metal2d_e3``, ``metal2d_e10``, ``metal3d_e10``, ``metal3d_e100``: the same yield strain
+    at a higher implicit CFL number, where the matrix-free default ends)."""
 
     path: str
     dt: float
@@ -94,6 +95,8 @@ SCENES = {
     "sand3d_fine": BenchCase("runs/sand3d.toml", 1e-3, 2, 5, dx_factor=0.5),
     "snow3d": BenchCase("runs/snow3d.toml", 1e-3, 5, 20),
     "metal3d": BenchCase("runs/metal3d.toml", 1e-3, 5, 20),
+    "metal3d_e10": BenchCase("runs/metal3d.toml", 1e-3, 4, 10, stiffness=10.0),
+    "metal3d_e100": BenchCase("runs/metal3d.toml", 1e-3, 4, 10, stiffness=100.0),
 }
 DEFAULT_CASES = ("sand2d", "snow2d", "metal2d_stiff")
 

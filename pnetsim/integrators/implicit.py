@@ -88,10 +88,11 @@ MATRIX_FREE_OPTION = "pnetsim_matrix_free"
 #: -pnetsim_matrix_free true|false``): 2D sand2d (3.8), snow2d (5.05), sand2d_fine (7.5),
 #: metal2d (30: 184 → 149 ms per step) and metal2d_e3 (51: 197 → 171) faster matrix-free,
 #: metal2d_e10 (94: 221 → 332) slower, metal2d_stiff (9.4e3) fails at the F₀ loop's cap, so
-#: the crossover is near 60 and 50 leaves a margin; 3D sand3d (0.94), snow3d (2.5) and metal3d
-#: (9.3) faster. (snow2d was slower matrix-free until the F₀ loop's Anderson mixing weighed
-#: nodes by mass: it hit the loop's cap.)
-MATRIX_FREE_CFL = {2: 50.0, 3: 13.5}
+#: the crossover is near 60 and 50 leaves a margin; 3D sand3d (0.94), snow3d (2.5), metal3d
+#: (9.3: 1612 → 538 ms), metal3d_e10 (29: 2652 → 1266) and metal3d_e100 (93: 5105 → 2131)
+#: faster, nothing measured above, so 100. (snow2d was slower matrix-free until the F₀ loop's
+#: Anderson mixing weighed nodes by mass: it hit the loop's cap.)
+MATRIX_FREE_CFL = {2: 50.0, 3: 100.0}
 #: Preconditioners that need no assembled matrix (the matrix-free operator has a diagonal).
 MATRIX_FREE_PCS = ("jacobi", "none")
 #: The norm Jacobi-CG on the operator stops on (``-ksp_norm_type`` wins; another

@@ -337,13 +337,13 @@ def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_optio
     with petsc_options(**ASSEMBLED):
         _, assembled = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
     assert not assembled.matrix_free
-    between = {}  # c Δt / Δx = 20: matrix-free in 2D only (3D is measured up to 9.3)
+    between = {}  # c Δt / Δx = 75: matrix-free in 3D only, where assembling costs 3^d more
     for dim in (2, 3):
         data = _flying_box(dim, [0.0] * dim)
-        data["integrator"]["dt"] = 0.171
+        data["integrator"]["dt"] = 0.641
         _, between[dim] = build(data, comm=MPI.COMM_SELF)
-        assert MATRIX_FREE_CFL[3] < between[dim].implicit_cfl() <= MATRIX_FREE_CFL[2]
-    assert between[2].matrix_free and not between[3].matrix_free
+        assert MATRIX_FREE_CFL[2] < between[dim].implicit_cfl() <= MATRIX_FREE_CFL[3]
+    assert between[3].matrix_free and not between[2].matrix_free
     for imp in (soft, stiff, assembled, *between.values()):
         imp.destroy()
 
