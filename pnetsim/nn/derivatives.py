@@ -219,45 +219,74 @@ def _scaled_inputs(q, col, l0, l_center, l_half, h, h_index, h_center, h_half, x
 
 
 @nb.njit(cache=True, inline="always")
-def _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A):
-    """A ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box of particle q."""
-    for a in range(3):
-        for b in range(3):
+def _stretch_of(F, U0, l0, V0, inv_box, q, d, A):
+    """A[q] ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box (``d`` literal, so the small loops unroll)."""
+    for b in range(d):
+        inv_s = inv_box / np.exp(l0[q, b])
+        for a in range(d):
             acc = 0.0
-            for i in range(3):
-                fv = F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b] + F[q, i, 2] * V0[q, 2, b]
+            for i in range(d):
+                fv = 0.0
+                for k in range(d):
+                    fv += F[q, i, k] * V0[q, k, b]
                 acc += U0[q, i, a] * fv
-            A[a, b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+            A[q, a, b] = acc * inv_s - (inv_box if a == b else 0.0)
 
 
 @nb.njit(cache=True)
-def _features_2d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center, h_half, x):
-    """2D ``PlasticityNet.features`` into x (n, 6 + k): A = ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box
-    row-major, then (l₀ − l_c)/l_h and the scaled hardening columns (one pass, no batched 2×2
-    products: torch's cost 0.1 µs per particle and op)."""
-    for q in range(F.shape[0]):
+def _relative_stretches(F, U0, l0, V0, inv_box, A):
+    """A[q] ← ((U₀ᵀ F V₀) Σ₀⁻¹ − I) / box for every particle, 2D or 3D: the stretch features'
+    argument, shared by the features and, in 3D, their chain rule."""
+    if F.shape[1] == 2:
+        for q in range(F.shape[0]):
+            _stretch_of(F, U0, l0, V0, inv_box, q, 2, A)
+    else:
+        for q in range(F.shape[0]):
+            _stretch_of(F, U0, l0, V0, inv_box, q, 3, A)
+
+
+@nb.njit(cache=True, inline="always")
+def _piola(G, U0, l0, V0, scale, q, d, P):
+    """P[q] ← e U₀ (G ⊘ Σ₀) V₀ᵀ, G = ∂y/∂A (column b of G over σ₀_b; the box cancels;
+    ``d`` literal)."""
+    for b in range(d):
+        s = np.exp(l0[q, b])
+        for a in range(d):
+            G[a, b] /= s
+    for i in range(d):
+        for j in range(d):
+            acc = 0.0
+            for a in range(d):
+                row = 0.0
+                for b in range(d):
+                    row += G[a, b] * V0[q, j, b]
+                acc += U0[q, i, a] * row
+            P[q, i, j] = scale * acc
+
+
+@nb.njit(cache=True)
+def _features_2d(A, l0, l_center, l_half, h, h_index, h_center, h_half, x):
+    """2D ``PlasticityNet.features`` into x (n, 6 + k): A row-major, then (l₀ − l_c)/l_h and
+    the scaled hardening columns (one pass, no batched 2×2 products: torch's cost 0.1 µs per
+    particle and op)."""
+    for q in range(A.shape[0]):
         for a in range(2):
             for b in range(2):
-                acc = 0.0
-                for i in range(2):
-                    acc += U0[q, i, a] * (F[q, i, 0] * V0[q, 0, b] + F[q, i, 1] * V0[q, 1, b])
-                x[q, 2 * a + b] = (acc / np.exp(l0[q, b]) - (1.0 if a == b else 0.0)) * inv_box
+                x[q, 2 * a + b] = A[q, a, b]
         _scaled_inputs(q, 4, l0, l_center, l_half, h, h_index, h_center, h_half, x)
 
 
 @nb.njit(cache=True)
-def _features_3d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center, h_half, x):
+def _features_3d(A, l0, l_center, l_half, h, h_index, h_center, h_half, x):
     """3D ``PlasticityNet.features`` into x (n, 23 + k): A's diagonal, the quadratic sign
     invariants pa², pb², pa·pb and the 8 triples of pa = (A01, A12, A02), pb = (A10, A21, A20),
     then (l₀ − l_c)/l_h and the scaled hardening columns."""
-    A = np.empty((3, 3))
     pa, pb = np.empty(3), np.empty(3)
-    for q in range(F.shape[0]):
-        _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A)
+    for q in range(A.shape[0]):
         for i in range(3):
-            x[q, i] = A[i, i]
-        pa[0], pa[1], pa[2] = A[0, 1], A[1, 2], A[0, 2]
-        pb[0], pb[1], pb[2] = A[1, 0], A[2, 1], A[2, 0]
+            x[q, i] = A[q, i, i]
+        pa[0], pa[1], pa[2] = A[q, 0, 1], A[q, 1, 2], A[q, 0, 2]
+        pb[0], pb[1], pb[2] = A[q, 1, 0], A[q, 2, 1], A[q, 2, 0]
         for i in range(3):
             x[q, 3 + i] = pa[i] * pa[i]
             x[q, 6 + i] = pb[i] * pb[i]
@@ -271,16 +300,15 @@ def _features_3d(F, U0, l0, V0, inv_box, l_center, l_half, h, h_index, h_center,
 
 
 @nb.njit(cache=True)
-def _stress_3d(F, U0, l0, V0, inv_box, gx, scale, P):
+def _stress_3d(A, U0, l0, V0, gx, scale, P):
     """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ, ∂y/∂A through the features' Jacobian at A (the chain rule
     of ``_features_3d``, written out)."""
-    A, G = np.empty((3, 3)), np.empty((3, 3))
+    G = np.empty((3, 3))
     pa, pb, da, db = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     ia, ja = (0, 1, 0), (1, 2, 2)  # pa_i = A[ia_i, ja_i], pb_i = A[ja_i, ia_i]
-    for q in range(F.shape[0]):
-        _relative_stretch_3d(F, U0, l0, V0, inv_box, q, A)
+    for q in range(A.shape[0]):
         for i in range(3):
-            pa[i], pb[i] = A[ia[i], ja[i]], A[ja[i], ia[i]]
+            pa[i], pb[i] = A[q, ia[i], ja[i]], A[q, ja[i], ia[i]]
             da[i] = 2.0 * pa[i] * gx[q, 3 + i] + pb[i] * gx[q, 9 + i]
             db[i] = 2.0 * pb[i] * gx[q, 6 + i] + pa[i] * gx[q, 9 + i]
         for t in range(8):
@@ -304,31 +332,17 @@ def _stress_3d(F, U0, l0, V0, inv_box, gx, scale, P):
         for i in range(3):
             G[i, i] = gx[q, i]
             G[ia[i], ja[i]], G[ja[i], ia[i]] = da[i], db[i]
-        for b in range(3):
-            sb = np.exp(l0[q, b])
-            for a in range(3):
-                G[a, b] /= sb
-        for i in range(3):
-            for j in range(3):
-                acc = 0.0
-                for a in range(3):
-                    acc += U0[q, i, a] * (
-                        G[a, 0] * V0[q, j, 0] + G[a, 1] * V0[q, j, 1] + G[a, 2] * V0[q, j, 2]
-                    )
-                P[q, i, j] = scale * acc
+        _piola(G, U0, l0, V0, scale, q, 3, P)
 
 
 @nb.njit(cache=True)
 def _stress_2d(gx, U0, l0, V0, scale, P):
-    """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ from the MLP's input gradient gx (its first 4 columns)."""
+    """P = e U₀ (∂y/∂A ⊘ Σ₀) V₀ᵀ from the MLP's input gradient gx (its first 4 columns: the
+    2D features are A itself)."""
+    G = np.empty((2, 2))
     for q in range(gx.shape[0]):
-        s0, s1 = np.exp(l0[q, 0]), np.exp(l0[q, 1])
-        g00, g01, g10, g11 = gx[q, 0] / s0, gx[q, 1] / s1, gx[q, 2] / s0, gx[q, 3] / s1
-        for i in range(2):
-            r0 = U0[q, i, 0] * g00 + U0[q, i, 1] * g10
-            r1 = U0[q, i, 0] * g01 + U0[q, i, 1] * g11
-            for j in range(2):
-                P[q, i, j] = scale * (r0 * V0[q, j, 0] + r1 * V0[q, j, 1])
+        G[0, 0], G[0, 1], G[1, 0], G[1, 1] = gx[q, 0], gx[q, 1], gx[q, 2], gx[q, 3]
+        _piola(G, U0, l0, V0, scale, q, 2, P)
 
 
 def _relative_stretch(F: torch.Tensor, frame: tuple, box: float) -> torch.Tensor:
@@ -346,17 +360,17 @@ def plasticitynet_gradient(
     box, scale = net.box, net.energy_scale
     U, L, V = (np.ascontiguousarray(t.numpy()) for t in frame)
     Fa, ha = np.ascontiguousarray(F.numpy()), np.ascontiguousarray(h.numpy())
-    x = np.empty((n, feature_count(d) + d + net.h_index.shape[0]))
+    A, x = np.empty((n, d, d)), np.empty((n, feature_count(d) + d + net.h_index.shape[0]))
+    _relative_stretches(Fa, U, L, V, 1.0 / box, A)
     features = _features_2d if d == 2 else _features_3d
-    scaling = (net.l_center, net.l_half, ha, net.h_index, net.h_center, net.h_half)
-    features(Fa, U, L, V, 1.0 / box, *scaling, x)
+    features(A, L, net.l_center, net.l_half, ha, net.h_index, net.h_center, net.h_half, x)
     with torch.no_grad():
         y, gx = mlp_input_gradient(net.linears, net.activation, torch.from_numpy(x))
     gx, P = np.ascontiguousarray(gx.numpy()), np.empty((n, d, d))
     if d == 2:
         _stress_2d(gx, U, L, V, scale, P)
     else:
-        _stress_3d(Fa, U, L, V, 1.0 / box, gx, scale, P)
+        _stress_3d(A, U, L, V, gx, scale, P)
     return scale * box * y, torch.from_numpy(P)
 
 
