@@ -318,7 +318,7 @@ def _worker(
                     "rebuilds": implicit.system.rebuilds - rebuilds0,
                     "stages": stages,
                     "failure": failure,
-                    "warning": implicit.tolerance_warning,
+                    "warning": (implicit.tolerance_warnings or [None])[-1],
                     "bytes_per_particle": memory,
                     "peak_rss_bytes": peak,
                 }
@@ -365,6 +365,10 @@ def split_worker_output(stdout: str) -> tuple[dict | None, str]:
     return record, "\n".join(rest).strip("\n")
 
 
+#: The record entries ``summarize_runs`` takes the median of over repeated runs.
+MEDIAN_KEYS = ("t_implicit", "t_explicit", "K", "speed_ratio")
+
+
 def summarize_runs(runs: list[dict]) -> dict:
     """One case's worker runs as one record: the run of median K (its iteration counts, stages
     and memory) with the medians of the step times, K and the ratio over all runs, and the
@@ -375,8 +379,7 @@ def summarize_runs(runs: list[dict]) -> dict:
         return failed[0] | {"ratio_range": (math.nan, math.nan), "runs": len(runs)}
     middle = sorted(runs, key=lambda r: r["K"])[(len(runs) - 1) // 2]
     ratios = [r["speed_ratio"] for r in runs]
-    medians = {k: statistics.median(r[k] for r in runs) for k in ("t_implicit", "t_explicit")}
-    medians |= {k: statistics.median(r[k] for r in runs) for k in ("K", "speed_ratio")}
+    medians = {k: statistics.median(r[k] for r in runs) for k in MEDIAN_KEYS}
     return middle | medians | {"ratio_range": (min(ratios), max(ratios)), "runs": len(runs)}
 
 
@@ -434,7 +437,7 @@ def run_implicit_benchmark(
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")
-        if r.get("warning"):  # the step's solution is not faithful (docs/scenes.md, tolerance)
+        if r["warning"]:  # the step's solution is not faithful (docs/scenes.md, tolerance)
             print(f"  {r['case']} warned: {r['warning']}")
     print("\nwall ms per implicit step by stage (nested stages count in their parents):")
     for r in records:

@@ -244,10 +244,9 @@ class ImplicitIntegrator(ParticleGridStages):
             "robust_solves": 0,
         }
         self._reported = dict(self.stats)
-        #: Materials whose yield strain the F₀ tolerance exceeded (``_check_tolerance``), and
-        #: the last such warning (without its "pnetsim: WARNING: " prefix).
-        self.tolerance_warnings = 0
-        self.tolerance_warning: str | None = None
+        #: One warning per material whose yield strain the F₀ tolerance exceeded
+        #: (``_check_tolerance``), without its "pnetsim: WARNING: " prefix.
+        self.tolerance_warnings: list[str] = []
         self.contraction: list[float] = []
         #: F₀ iterations of each step solved since the last ``progress_info`` (a mean hides the
         #: impacts: snow2d's flight takes one per step, its impact 9–39).
@@ -444,8 +443,7 @@ class ImplicitIntegrator(ParticleGridStages):
             yield_strain = model.yield_strain()
             if yield_strain is None or strain <= yield_strain:
                 continue
-            self.tolerance_warnings += 1
-            self.tolerance_warning = (
+            warning = (
                 f"step {self.step_index + 1}: the F0 tolerance "
                 f"({self.settings.tolerance:g} x {self._vtol / self.settings.tolerance:.3g}"
                 f" m/s) allows a strain error of {strain:.2g} per step, "
@@ -453,8 +451,9 @@ class ImplicitIntegrator(ParticleGridStages):
                 f"{yield_strain:.2g} of material {model.name!r}: its plastic flow would be "
                 f"the solver's error; tighten [integrator] tolerance or dt"
             )
+            self.tolerance_warnings.append(warning)
             if self.grid.comm.rank == 0:
-                print(f"pnetsim: WARNING: {self.tolerance_warning}", file=sys.stderr, flush=True)
+                print(f"pnetsim: WARNING: {warning}", file=sys.stderr, flush=True)
 
     def _momentum_p2g(self) -> None:
         """P2G of mass and momentum (no stress) and, in the same pass, what ``_predict`` reads:

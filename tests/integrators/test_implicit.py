@@ -915,17 +915,17 @@ def test_a_tolerance_looser_than_the_yield_strain_is_a_warning(E, warns, capfd):
     for _ in range(2):
         imp.step(scene.integrator.dt)
     err = capfd.readouterr().err
-    assert imp.tolerance_warnings == int(warns)
+    assert len(imp.tolerance_warnings) == int(warns)
     assert err.count("WARNING") == int(warns)
     if warns:
         assert "material 'metal'" in err and "yield strain" in err and "step 1" in err
-        assert f"pnetsim: WARNING: {imp.tolerance_warning}" in err  # kept for the bench
+        assert f"pnetsim: WARNING: {imp.tolerance_warnings[0]}" in err  # kept for the bench
     else:
-        assert imp.tolerance_warning is None
+        assert imp.tolerance_warnings == []
     imp.destroy()
     scene, sand = build(_column(), comm=MPI.COMM_SELF)
     sand.step(scene.integrator.dt)
-    assert sand.tolerance_warnings == 0 and sand.models[0].yield_strain() is None
+    assert sand.tolerance_warnings == [] and sand.models[0].yield_strain() is None
     sand.destroy()
 
 
