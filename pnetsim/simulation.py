@@ -73,6 +73,9 @@ class Simulation:
         self.walls = Walls(self.grid, scene.boundary, scene.domain.wall_cells)
         self.time, self.step, self.frame = 0.0, 0, 0
         self.outputs = 0  # scheduled frames written: the next is due at outputs · interval
+        #: (step, time) of the checkpoint on disk, the state a failed step's message points to
+        self.checkpointed: tuple[int, float] | None = None
+        self.frame_time = 0.0  # of the last frame written
         if restart:
             particles = self._restore()
         else:
@@ -139,6 +142,7 @@ class Simulation:
         write_checkpoint(
             self.out_dir / CHECKPOINT_FILE, self.comm, self.particles, self.n_total, meta
         )
+        self.checkpointed = (self.step, self.time)
 
     def _restore(self) -> ParticleSet:
         path = self.out_dir / CHECKPOINT_FILE
@@ -157,7 +161,23 @@ class Simulation:
         )
         self.outputs = int(meta["outputs"])
         self.n_total = self.comm.allreduce(len(particles), op=MPI.SUM)
+        self.checkpointed = (self.step, self.time)
         return particles
+
+    def _resume_hint(self) -> str:
+        """Where a run stopped by a failed step can go on from: its last good checkpoint (the
+        failed step wrote none, so the one on disk is), or the frames if it has none yet."""
+        if self.checkpointed is None:
+            return (
+                f"no checkpoint yet (one is written every {self.scene.output.checkpoint_every} "
+                f"frames); {self.out_dir / PARTICLES_FILE} holds its frames up to t = "
+                f"{self.frame_time:g} s"
+            )
+        step, time = self.checkpointed
+        return (
+            f"the last good checkpoint is {self.out_dir / CHECKPOINT_FILE} (step {step}, "
+            f"t = {time:g} s): `pnetsim run <scene> --restart {self.out_dir}` resumes from it"
+        )
 
     # ------------------------------------------------------------------------- output
     @property
@@ -174,6 +194,7 @@ class Simulation:
                     global_shape=self.grid.nodes,
                 )
             self.file.write_frame(self.frame, self.time, self.step, self.particles, grid_mass=block)
+            self.frame_time = self.time
         self.progress.frame(
             self.frame,
             self.time,
@@ -199,8 +220,11 @@ class Simulation:
         )
         wrote_last = True
         while self.step < end_step:
-            for _ in range(sub):
-                self.integrator.step(dt / sub)
+            try:
+                for _ in range(sub):
+                    self.integrator.step(dt / sub)
+            except SimulationError as exc:  # raised on every rank alike
+                raise SimulationError(f"{str(exc).rstrip('.')}; {self._resume_hint()}") from exc
             self.step += 1
             self.time = t_start + (self.step - step_start) * dt
             self.progress.step(self.time, self.step)

@@ -1,5 +1,6 @@
 """Whole runs: what lands on disk, and restart = uninterrupted run."""
 
+import re
 import tempfile
 from pathlib import Path
 
@@ -10,6 +11,7 @@ from conftest import assert_all_ranks, scene_dict
 from mpi4py import MPI
 
 from pnetsim.config import scene_from_dict
+from pnetsim.errors import SimulationError
 from pnetsim.io import list_frames, read_frame
 from pnetsim.simulation import Simulation
 
@@ -125,3 +127,70 @@ def test_implicit_plastic_run_restarts_exactly():
     for key in ("x", "v", "F", "log_jp", "plastic_strain"):
         scale = max(np.abs(a[key]).max(), 1e-30)
         assert_all_ranks(np.abs(a[key] - b[key]).max() <= 1e-12 * scale, f"{key} after restart")
+
+
+def _failing_at(sim: Simulation, step: int) -> None:
+    """Make ``sim``'s integrator fail as a diverged step does (on every rank alike) when it
+    reaches ``step``."""
+    real = sim.integrator.step
+
+    def step_or_fail(dt: float) -> None:
+        if sim.integrator.step_index + 1 == step:
+            raise SimulationError(f"step {step}: SNES DIVERGED_LINE_SEARCH at dt = {dt:g} s.")
+        real(dt)
+
+    sim.integrator.step = step_or_fail
+
+
+@pytest.mark.mpi
+def test_a_failed_step_names_the_last_good_checkpoint_and_a_restart_resumes_from_it():
+    """The Faults rule: the message names the step, the cause and the last good checkpoint;
+    nothing written is lost; ``--restart`` continues from that checkpoint."""
+    comm = MPI.COMM_WORLD
+    tmp = shared_tmpdir(comm)
+    run(_falling_block(0.012), tmp / "whole", comm)
+    out = tmp / "failed"
+    sim = Simulation(scene_from_dict(_falling_block(0.012)), out, comm, progress="none")
+    _failing_at(sim, 101)  # checkpoints at steps 40 and 120 (every 2 frames of 40 steps)
+    message = None
+    try:
+        sim.run()
+    except SimulationError as e:
+        message = str(e)
+    finally:
+        sim.close()
+    expected = (
+        f"step 101: SNES DIVERGED_LINE_SEARCH at dt = 0.0001 s; the last good checkpoint is "
+        f"{out / 'checkpoint.h5'} (step 40, t = 0.004 s): `pnetsim run <scene> --restart "
+        f"{out}` resumes from it"
+    )
+    assert_all_ranks(message == expected, f"got {message!r}")
+    assert_all_ranks(len(set(comm.allgather(message))) == 1, "the ranks disagree")
+    steps = [s for _, _, s in list_frames(out / "particles.h5")]
+    assert_all_ranks(steps == [0, 40, 80], f"frames on disk {steps}")  # the last at step 80
+    run(_falling_block(0.012), out, comm, restart=True)
+    a, b = read_frame(tmp / "whole" / "particles.h5"), read_frame(out / "particles.h5")
+    assert_all_ranks(a["step"] == b["step"] == 120, f"final steps {a['step']} {b['step']}")
+    for key in ("x", "v", "F"):
+        ok = np.abs(a[key] - b[key]).max() <= 1e-12 * np.abs(a[key]).max()
+        assert_all_ranks(ok, f"{key} differs after the restart")
+
+
+def test_a_step_failing_before_the_first_checkpoint_says_where_the_frames_are(tmp_path):
+    data = _falling_block(0.012)
+    data["materials"]["soft"].update(
+        elasticity="stvk_hencky", plasticity="drucker_prager", friction_angle=35.0
+    )
+    # one F0 iteration cannot meet the tolerance on the first step: a real failure
+    data["integrator"] = {
+        "type": "implicit", "dt": 2e-3, "max_fixed_point_iterations": 1, "max_cutbacks": 0
+    }  # fmt: skip
+    with pytest.raises(SimulationError) as info:
+        run(data, tmp_path, MPI.COMM_SELF)
+    message = str(info.value)
+    assert re.match(r"step [12]: the F0 fixed-point loop reached its cap of 1 ", message)
+    assert message.endswith(
+        f"; no checkpoint yet (one is written every 2 frames); {tmp_path / 'particles.h5'} "
+        f"holds its frames up to t = 0 s"
+    )
+    assert [s for _, _, s in list_frames(tmp_path / "particles.h5")] == [0]
