@@ -6,11 +6,13 @@ runs a ``Simulation``; output is written in parallel (see ``pnetsim.io``).
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from mpi4py import MPI
+from petsc4py import PETSc
 
 import pnetsim
 from pnetsim import log
@@ -179,6 +181,26 @@ class Simulation:
             f"t = {time:g} s): `pnetsim run <scene> --restart {self.out_dir}` resumes from it"
         )
 
+    def _warn_unused_options(self) -> None:
+        """Name the PETSc options the solvers left unread (mistyped, or for a solver this run
+        does not have, such as GAMG's on a matrix-free Newton system) as soon as they have
+        read theirs: PETSc's own report (``-options_left``) comes only at exit, after a batch
+        job's hours. Left to that report: ``-options_left`` and the integrator's late ones."""
+        opts = PETSc.Options()
+        late = (*self.integrator.late_option_prefixes, "options_left")
+        unused = sorted(
+            name for name in opts.getAll() if not name.startswith(late) and not opts.used(name)
+        )
+        if unused and self.comm.rank == 0:
+            names = ", ".join(f"-{name}" for name in unused)
+            print(
+                f"pnetsim: WARNING: step {self.step}: no solver of this run read the PETSc "
+                f"option(s) {names} (mistyped, or for a solver it does not have); the run goes "
+                f"on without them",
+                file=sys.stderr,
+                flush=True,
+            )
+
     # ------------------------------------------------------------------------- output
     @property
     def next_output(self) -> float:
@@ -219,6 +241,7 @@ class Simulation:
             else max(0, round((self.scene.end_time - t_start) / dt))
         )
         wrote_last = True
+        unchecked = True  # the PETSc options nobody read
         while self.step < end_step:
             try:
                 for _ in range(sub):
@@ -227,6 +250,9 @@ class Simulation:
                 raise SimulationError(f"{str(exc).rstrip('.')}; {self._resume_hint()}") from exc
             self.step += 1
             self.time = t_start + (self.step - step_start) * dt
+            if unchecked and self.integrator.options_read:
+                self._warn_unused_options()
+                unchecked = False
             self.progress.step(self.time, self.step)
             wrote_last = False
             if self.time >= self.next_output - eps:

@@ -7,7 +7,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import assert_all_ranks, scene_dict
+from conftest import assert_all_ranks, petsc_options, scene_dict
 from mpi4py import MPI
 
 from pnetsim.config import scene_from_dict
@@ -194,3 +194,36 @@ def test_a_step_failing_before_the_first_checkpoint_says_where_the_frames_are(tm
         f"holds its frames up to t = 0 s"
     )
     assert [s for _, _, s in list_frames(tmp_path / "particles.h5")] == [0]
+
+
+@pytest.mark.mpi
+def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_theirs(capsys):
+    """Not only at exit: a mistyped option, or one for a solver the run does not have (GAMG's
+    on a matrix-free Newton system, SNES's on an explicit run), is named on rank 0's stderr
+    at the step where the solvers have read their options; the robust retry's are read only
+    when a linear solve fails, so they are left to PETSc's report at exit."""
+    comm = MPI.COMM_WORLD
+    tmp = shared_tmpdir(comm)
+    implicit = _falling_block(0.008)
+    implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
+    warning = re.compile(
+        r"pnetsim: WARNING: step \d+: no solver of this run read the PETSc option\(s\) (.*) "
+        r"\(mistyped, or for a solver it does not have\)"
+    )
+
+    def check(expected: list[str], what: str) -> None:
+        found = warning.findall(capsys.readouterr().err)
+        names = [found[0].split(", ")] if found else []
+        wanted = [expected] if expected and comm.rank == 0 else []
+        assert_all_ranks(names == wanted, f"{what}: named {names}")
+
+    late = {"robust_mg_levels_ksp_type": "richardson"}
+    with petsc_options(snes_tpye="qn", pc_gamg_threshold="0.01", **late):
+        run(implicit, tmp / "matrix_free", comm)
+    check(["-pc_gamg_threshold", "-snes_tpye"], "matrix-free")
+    with petsc_options(pnetsim_matrix_free="false", pc_gamg_threshold="0.01", **late):
+        run(implicit, tmp / "assembled", comm)  # GAMG reads it
+    check([], "assembled")
+    with petsc_options(snes_monitor=""):
+        run(_falling_block(0.008), tmp / "explicit", comm)
+    check(["-snes_monitor"], "explicit")

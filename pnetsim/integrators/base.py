@@ -1,8 +1,9 @@
 """What every integrator is to ``Simulation``, and the stages the integrators share.
 
 ``Integrator`` is the protocol ``Simulation`` drives (it names no integrator class):
-``particles``, ``step(dt)``, ``grid_mass()``, ``progress_info()``, ``destroy()``, and a
-``time_stepping(scene)`` class method that owns the integrator's time-step limits.
+``particles``, ``step(dt)``, ``grid_mass()``, ``progress_info()``, ``destroy()``, whether its
+solvers have read their PETSc options (``options_read``), and a ``time_stepping(scene)`` class
+method that owns the integrator's time-step limits.
 
 ``ParticleGridStages`` holds the shared stages: the P2G transfer of mass and momentum (with the
 explicit internal force fused in when ``stress_scale = Δt``), the domain check, migration, and
@@ -35,6 +36,14 @@ class Integrator(Protocol):
     particles: ParticleSet
     #: Steps taken since the run's start (substeps counted), for the messages that name one.
     step_index: int
+    #: Prefixes of the PETSc options its solvers read only on rare paths (a retry), not by
+    #: the time ``options_read`` is true.
+    late_option_prefixes: tuple[str, ...]
+
+    @property
+    def options_read(self) -> bool:
+        """Whether its solvers have read every PETSc option they take (but the late ones)."""
+        ...
 
     @classmethod
     def time_stepping(cls, scene: Scene) -> tuple[float, int]:

@@ -44,6 +44,10 @@ def _momentum_to_velocity(m: np.ndarray, p: np.ndarray, dv: np.ndarray) -> None:
 class ExplicitIntegrator(ParticleGridStages):
     """Advances ``self.particles`` by explicit MPM steps. Collective: ``step``."""
 
+    #: It has no PETSc solver: every solver option of a run is unused.
+    options_read = True
+    late_option_prefixes = ()
+
     @classmethod
     def time_stepping(cls, scene: Scene) -> tuple[float, int]:
         """(Δt, substeps): Δt within the CFL limit C Δx / c (docs/method.md §2), or split."""

@@ -175,6 +175,9 @@ def wall_constraints(walls: Walls, owned_shape: tuple[int, ...], dim: int):
 class ImplicitIntegrator(ParticleGridStages):
     """Advances ``self.particles`` by implicit steps. Collective: ``step``."""
 
+    #: The robust retry solver's multigrid reads its options only when a linear solve fails.
+    late_option_prefixes = (ROBUST_PREFIX,)
+
     @classmethod
     def time_stepping(cls, scene: Scene) -> tuple[float, int]:
         """Any Δt: stability comes from the method; accuracy is the scene's choice."""
@@ -251,6 +254,12 @@ class ImplicitIntegrator(ParticleGridStages):
         #: F₀ iterations of each step solved since the last ``progress_info`` (a mean hides the
         #: impacts: snow2d's flight takes one per step, its impact 9–39).
         self.fixed_point_counts: list[int] = []
+
+    @property
+    def options_read(self) -> bool:
+        """True after the first Newton step: SNES and KSP read their options when created, the
+        preconditioner (GAMG's levels) at its first set-up."""
+        return self.stats["newton"] > 0
 
     def implicit_cfl(self) -> float:
         """c Δt / Δx at the scene's Δt for the stiffest material (c: its P-wave speed)."""
