@@ -9,8 +9,9 @@ time against the ground truth and the particle positions against the tightest to
 run (Δx units; the tightest: the first criterion's smallest tolerance). Printed: F₀
 iterations per step, cutbacks, wall seconds, IoU mean / min / final
 against the ground truth, mean / max position difference to the tightest run. The ground
-truth is an explicit run of the same scene at its own Δt (``--reference DIR``; made here if
-DIR has none). ``--set KEY=VALUE`` adds another ``[integrator]`` key to every implicit run.
+truth is an explicit run of the same scene at its own Δt, or in substeps at the explicit
+stability limit where that Δt is above it (``--reference DIR``; made here if DIR has none).
+``--set KEY=VALUE`` adds another ``[integrator]`` key to every implicit run.
 
     .venv/bin/python runs/validation/implicit_tolerance.py --scene runs/sand2d.toml \\
         --reference out/tolerance/sand2d/explicit --end 0.3 --tolerances 1e-2,3e-3,1e-3
@@ -80,9 +81,12 @@ def main() -> None:
     name = args.scene.stem
     ref = args.reference or args.out / name / "explicit"
     if not (ref / "particles.h5").exists():
-        data = {**base, "integrator": {**base["integrator"], "type": "explicit"}}
+        # at the scene's Δt, or in substeps at the explicit limit where it is above it
+        explicit = {"type": "explicit", "on_cfl_violation": "substep"}
+        data = {**base, "integrator": {**base["integrator"], **explicit}}
         wall, _ = _run(data, args.scene, ref)
-        print(f"ground truth: explicit, dt = {data['integrator']['dt']:g} s, {wall:.1f} s wall")
+        print(f"ground truth: explicit, dt = {data['integrator']['dt']:g} s (substeps at the "
+              f"CFL limit where it is above it), {wall:.1f} s wall")  # fmt: skip
     tols = sorted((float(t) for t in args.tolerances.split(",")), reverse=True)
     runs = []
     criteria = args.criteria.split(",")
