@@ -61,30 +61,30 @@ def _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, 
 
 @nb.njit(cache=True)
 def _apply_2d(slots, b, C, u, f):
-    dF, dP = np.empty(4), np.empty(4)
     for q in range(slots.shape[0]):
-        g00 = g01 = g10 = g11 = 0.0  # ΔF / Δt = Σ_k u_k ⊗ b_k
+        g0 = g1 = g2 = g3 = 0.0  # ΔF / Δt = Σ_k u_k ⊗ b_k, row-major
         for k in range(9):
             n = slots[q, k]
             if n < 0:  # no unknown: the direction is zero there
                 continue
             b0, b1 = b[q, k, 0], b[q, k, 1]
             u0, u1 = u[n, 0], u[n, 1]
-            g00 += u0 * b0
-            g01 += u0 * b1
-            g10 += u1 * b0
-            g11 += u1 * b1
-        dF[0], dF[1], dF[2], dF[3] = g00, g01, g10, g11
-        for r in range(4):
-            dP[r] = C[q, r, 0] * dF[0] + C[q, r, 1] * dF[1] + C[q, r, 2] * dF[2]
-            dP[r] += C[q, r, 3] * dF[3]
+            g0 += u0 * b0
+            g1 += u0 * b1
+            g2 += u1 * b0
+            g3 += u1 * b1
+        # ΔP = C_q ΔF, in scalars rather than small work arrays
+        p0 = C[q, 0, 0] * g0 + C[q, 0, 1] * g1 + C[q, 0, 2] * g2 + C[q, 0, 3] * g3
+        p1 = C[q, 1, 0] * g0 + C[q, 1, 1] * g1 + C[q, 1, 2] * g2 + C[q, 1, 3] * g3
+        p2 = C[q, 2, 0] * g0 + C[q, 2, 1] * g1 + C[q, 2, 2] * g2 + C[q, 2, 3] * g3
+        p3 = C[q, 3, 0] * g0 + C[q, 3, 1] * g1 + C[q, 3, 2] * g2 + C[q, 3, 3] * g3
         for k in range(9):
             n = slots[q, k]
             if n < 0:
                 continue
             b0, b1 = b[q, k, 0], b[q, k, 1]
-            f[n, 0] += dP[0] * b0 + dP[1] * b1
-            f[n, 1] += dP[2] * b0 + dP[3] * b1
+            f[n, 0] += p0 * b0 + p1 * b1
+            f[n, 1] += p2 * b0 + p3 * b1
 
 
 @nb.njit(cache=True)
