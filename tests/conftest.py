@@ -8,11 +8,25 @@ on one rank fails every rank instead of leaving the other blocked in a collectiv
 from __future__ import annotations
 
 import gc
+import getpass
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from mpi4py import MPI
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Under ``mpiexec``, give each rank its own base temporary directory: pytest's default
+    one is numbered per run and cleaned of old runs, which two ranks started together would
+    race for (one warned that it could not remove the other's directory). Rank-shared
+    directories come from ``comm.bcast`` (``tests/io/io_testdata.shared_tmpdir``)."""
+    comm = MPI.COMM_WORLD
+    if comm.size > 1 and config.option.basetemp is None:
+        root = Path(tempfile.gettempdir()) / f"pytest-of-{getpass.getuser()}"
+        config.option.basetemp = str(root / f"pnetsim-{comm.size}-ranks-rank{comm.rank}")
 
 
 def assert_all_ranks(ok: bool, message: str = "", comm: MPI.Comm = MPI.COMM_WORLD) -> None:
