@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gc
 import getpass
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -21,8 +22,8 @@ from mpi4py import MPI
 def pytest_configure(config: pytest.Config) -> None:
     """Under ``mpiexec``, give each rank its own base temporary directory: pytest's default
     one is numbered per run and cleaned of old runs, which two ranks started together would
-    race for (one warned that it could not remove the other's directory). Rank-shared
-    directories come from ``comm.bcast`` (``tests/io/io_testdata.shared_tmpdir``)."""
+    race for (one warned that it could not remove the other's directory). A directory all
+    ranks share is the ``shared_dir`` fixture."""
     comm = MPI.COMM_WORLD
     if comm.size > 1 and config.option.basetemp is None:
         root = Path(tempfile.gettempdir()) / f"pytest-of-{getpass.getuser()}"
@@ -40,6 +41,18 @@ def assert_all_ranks(ok: bool, message: str = "", comm: MPI.Comm = MPI.COMM_WORL
 @pytest.fixture
 def comm() -> MPI.Comm:
     return MPI.COMM_WORLD
+
+
+@pytest.fixture
+def shared_dir() -> Iterator[Path]:
+    """A temporary directory made by rank 0 and seen by every rank (``tmp_path`` differs per
+    rank), removed after the test. Collective."""
+    comm = MPI.COMM_WORLD
+    path = Path(comm.bcast(tempfile.mkdtemp(prefix="pnetsim-") if comm.rank == 0 else None))
+    yield path
+    comm.Barrier()
+    if comm.rank == 0:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

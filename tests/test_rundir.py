@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from conftest import assert_all_ranks, scene_dict
 from mpi4py import MPI
-from test_simulation import shared_tmpdir
 
 import pnetsim.simulation
 from pnetsim.config import scene_from_dict
@@ -184,9 +183,9 @@ def test_force_never_removes_a_symlinked_target(tmp_path):
 
 
 @pytest.mark.mpi
-def test_force_on_all_ranks_keeps_foreign_files_and_replaces_the_run(capsys):
+def test_force_on_all_ranks_keeps_foreign_files_and_replaces_the_run(capsys, shared_dir):
     comm = MPI.COMM_WORLD
-    out = shared_tmpdir(comm) / "r"
+    out = shared_dir / "r"
     run(_scene(0.004), out, comm)
     files = _foreign(out) if comm.rank == 0 else None
     files = comm.bcast(files, root=0)
@@ -201,9 +200,9 @@ def test_force_on_all_ranks_keeps_foreign_files_and_replaces_the_run(capsys):
 
 
 @pytest.mark.mpi
-def test_refusals_are_raised_alike_on_all_ranks_and_create_nothing():
+def test_refusals_are_raised_alike_on_all_ranks_and_create_nothing(shared_dir):
     comm = MPI.COMM_WORLD
-    tmp = shared_tmpdir(comm)
+    tmp = shared_dir
     try:
         run(_too_big_dt(), tmp / "r", comm, force=True)
         caught = None

@@ -1,7 +1,6 @@
 """Whole runs: what lands on disk, and restart = uninterrupted run."""
 
 import re
-import tempfile
 from pathlib import Path
 
 import h5py
@@ -14,11 +13,6 @@ from pnetsim.config import scene_from_dict
 from pnetsim.errors import SimulationError
 from pnetsim.io import list_frames, read_frame
 from pnetsim.simulation import Simulation
-
-
-def shared_tmpdir(comm: MPI.Comm) -> Path:
-    path = tempfile.mkdtemp(prefix="pnetsim-") if comm.rank == 0 else None
-    return Path(comm.bcast(path, root=0))
 
 
 def run(data: dict, out: Path, comm=MPI.COMM_WORLD, restart=False, **kw) -> Simulation:
@@ -77,9 +71,9 @@ def test_grid_mass_output_sums_to_the_particle_mass(tmp_path):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
-def test_restart_continues_exactly_where_the_run_stopped(dim):
+def test_restart_continues_exactly_where_the_run_stopped(dim, shared_dir):
     comm = MPI.COMM_WORLD
-    tmp = shared_tmpdir(comm)
+    tmp = shared_dir
     run(_falling_block(0.012, dim), tmp / "whole", comm)
     run(_falling_block(0.006, dim), tmp / "split", comm)  # stops, with its checkpoint at 0.006
     run(_falling_block(0.012, dim), tmp / "split", comm, restart=True)
@@ -97,10 +91,10 @@ def test_restart_continues_exactly_where_the_run_stopped(dim):
 
 
 @pytest.mark.mpi
-def test_implicit_plastic_run_restarts_exactly():
+def test_implicit_plastic_run_restarts_exactly(shared_dir):
     """Checkpoints carry what the implicit step needs (v, F^E, the plastic state)."""
     comm = MPI.COMM_WORLD
-    tmp = shared_tmpdir(comm)
+    tmp = shared_dir
 
     def column(end: float) -> dict:
         data = _falling_block(end)
@@ -143,11 +137,13 @@ def _failing_at(sim: Simulation, step: int) -> None:
 
 
 @pytest.mark.mpi
-def test_a_failed_step_names_the_last_good_checkpoint_and_a_restart_resumes_from_it():
+def test_a_failed_step_names_the_last_good_checkpoint_and_a_restart_resumes_from_it(
+    shared_dir,
+):
     """The Faults rule: the message names the step, the cause and the last good checkpoint;
     nothing written is lost; ``--restart`` continues from that checkpoint."""
     comm = MPI.COMM_WORLD
-    tmp = shared_tmpdir(comm)
+    tmp = shared_dir
     run(_falling_block(0.012), tmp / "whole", comm)
     out = tmp / "failed"
     sim = Simulation(scene_from_dict(_falling_block(0.012)), out, comm, progress="none")
@@ -197,13 +193,15 @@ def test_a_step_failing_before_the_first_checkpoint_says_where_the_frames_are(tm
 
 
 @pytest.mark.mpi
-def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_theirs(capsys):
+def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_theirs(
+    capsys, shared_dir
+):
     """Not only at exit: a mistyped option, or one for a solver the run does not have (GAMG's
     on a matrix-free Newton system, SNES's on an explicit run), is named on rank 0's stderr
     at the step where the solvers have read their options; the robust retry's are read only
     when a linear solve fails, so they are left to PETSc's report at exit."""
     comm = MPI.COMM_WORLD
-    tmp = shared_tmpdir(comm)
+    tmp = shared_dir
     implicit = _falling_block(0.008)
     implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
     warning = re.compile(

@@ -2,14 +2,7 @@
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
-
 import numpy as np
-from mpi4py import MPI
 
 from pnetsim.constitutive.model import STATE_FIELDS
 from pnetsim.particles import ParticleSet
@@ -54,16 +47,3 @@ def local_ids(layout: str, n_total: int, rank: int, size: int) -> np.ndarray:
 def local_part(full: ParticleSet, ids: np.ndarray, seed: int = 1) -> ParticleSet:
     """The particles with ``ids``, in shuffled order (writers must sort by id themselves)."""
     return full.take(np.random.default_rng(seed).permutation(ids))
-
-
-@contextmanager
-def shared_tmpdir(comm: MPI.Comm = MPI.COMM_WORLD) -> Iterator[Path]:
-    """A temporary directory made by rank 0 and seen by every rank (pytest's ``tmp_path``
-    differs per rank). Collective."""
-    path = Path(comm.bcast(tempfile.mkdtemp(prefix="pnetsim-io-") if comm.rank == 0 else None))
-    try:
-        yield path
-    finally:
-        comm.Barrier()
-        if comm.rank == 0:
-            shutil.rmtree(path, ignore_errors=True)

@@ -6,9 +6,6 @@ empty; both h5py modes must produce the same file, rows ordered by id.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import meshio
 import numpy as np
 import pytest
@@ -18,7 +15,6 @@ from io_testdata import (
     local_ids,
     local_part,
     reference_particles,
-    shared_tmpdir,
 )
 from mpi4py import MPI
 
@@ -36,12 +32,6 @@ from pnetsim.io import (
 pytestmark = pytest.mark.mpi
 COMM = MPI.COMM_WORLD
 N = 301  # interleaved on 2 ranks: ~150 runs per rank, the point-selection path
-
-
-@pytest.fixture
-def shared_dir() -> Iterator[Path]:
-    with shared_tmpdir(COMM) as path:
-        yield path
 
 
 def frame_mismatches(got: dict, want, time: float, step: int) -> list[str]:
