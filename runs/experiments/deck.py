@@ -7,6 +7,7 @@
     .venv/bin/python runs/experiments/deck.py --scene sand2d --end-time 1.0 --fine-end-time 0.01
     .venv/bin/python runs/experiments/deck.py --scene sand3d,snow3d,metal3d --energies elastic \\
         --ranks 2 --figures runs/experiments
+    .venv/bin/python runs/experiments/deck.py --scene sand3d --dt 4e-3 --ranks 2
 
 For each scene of ``DECK`` it runs, each as its own process (``--ranks`` MPI ranks,
 ``--jobs`` at a time):
@@ -37,9 +38,11 @@ scene is von Mises.
 
 Our 2-core machine forces short windows (the defaults in ``DECK``); ``--end-time`` and
 ``--fine-end-time`` set them for a bigger machine (the scene files' ``[time] end`` is the full
-deck). A scene is added by a ``DECK`` entry; ``metal2d_stiff`` (E = 1e10, where no
-explicit ground truth at 1e-5 exists: ``truth_dt=None`` makes the explicit run at its CFL
-limit the reference, 235 000 steps over its 0.1 s window) is one.
+deck). ``--dt`` replaces the deck's large Δt of the implicit runs (e.g. a 3D scene at a larger
+multiple of its coarse grid's explicit limit). A scene is added by a ``DECK`` entry;
+``metal2d_stiff`` (E = 1e10, where no explicit ground truth at 1e-5 exists: ``truth_dt=None``
+makes the explicit run at its CFL limit the reference, 235 000 steps over its 0.1 s window) is
+one.
 
 ``--reuse`` keeps runs whose recorded specification is unchanged (re-measure, re-plot). A
 ratio of two runs' timings is marked ``†`` where they come from different invocations: a kept
@@ -653,6 +656,17 @@ def render_3d(name: str, runs: list[tuple[str, Path]], where: Path) -> list[str]
 
 
 # ----------------------------------------------------------------------------- driver
+def with_overrides(entry: Entry, args: argparse.Namespace) -> Entry:
+    """``entry`` with the command line's windows (``--end-time``, ``--fine-end-time``, the
+    latter only where the entry has a short window) and large Δt (``--dt``)."""
+    return replace(
+        entry,
+        end=args.end_time or entry.end,
+        large_dt=args.dt or entry.large_dt,
+        fine_end=(args.fine_end_time or entry.fine_end) if entry.fine_dt else entry.fine_end,
+    )
+
+
 def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
     from pnetsim.config import load_scene
 
@@ -663,11 +677,7 @@ def run_scene(name: str, entry: Entry, args: argparse.Namespace) -> list[dict]:
     base = tomllib.loads(scene_file.read_text())
     frame = float(base.get("output", {}).get("interval", 0.01))
     stable_dt = load_scene(scene_file, integrator="explicit").stable_dt()
-    entry = replace(
-        entry,
-        end=args.end_time or entry.end,
-        fine_end=(args.fine_end_time or entry.fine_end) if entry.fine_dt else entry.fine_end,
-    )
+    entry = with_overrides(entry, args)
     specs = plan(name, entry, args.energies, stable_dt)
     # longest first, so that two jobs at a time finish together
     cost = {"explicit": 1.0, "implicit": 300.0}
@@ -767,6 +777,9 @@ def _args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default="sand2d", help=f"comma-separated, of {', '.join(DECK)}")
     ap.add_argument("--end-time", type=float, help="large-Δt window, s (default: per scene)")
+    ap.add_argument(
+        "--dt", type=float, help="the implicit runs' large Δt, s (default: per scene, the deck's)"
+    )
     ap.add_argument(
         "--fine-end-time", type=float, help="short window of the Δt = 1e-5 runs, s (per scene)"
     )

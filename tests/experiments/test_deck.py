@@ -96,6 +96,20 @@ def test_plan_3d_has_no_short_window(deck):
         assert all((ROOT / m).exists() for m in entry.models.values())
 
 
+def test_command_line_overrides(deck):
+    """--dt replaces the implicit runs' large Δt; --fine-end-time only where a short window is."""
+    args = deck._args(["--scene", "sand3d", "--dt", "4e-3", "--end-time", "0.2"])
+    entry = deck.with_overrides(deck.DECK["sand3d"], args)
+    assert (entry.large_dt, entry.end) == (4e-3, 0.2)
+    runs = deck.plan("sand3d", entry, ("elastic",), stable_dt=4.25e-4)
+    assert [(r["run"], r["dt"], r["end"]) for r in runs] == [
+        ("explicit_4e-04", 4.25e-4, 0.2),
+        ("implicit_elastic_4e-03", 4e-3, 0.2),
+    ]
+    kept = deck.with_overrides(deck.DECK["sand2d"], deck._args(["--fine-end-time", "0.01"]))
+    assert (kept.large_dt, kept.end, kept.fine_end) == (1e-3, deck.DECK["sand2d"].end, 0.01)
+
+
 def test_runs_and_bookkeeping(deck, tmp_path, capfd):
     """Every run of a tiny deck, then the rows: IoU against the window's truth, ratios."""
     base = _tiny_sand()
