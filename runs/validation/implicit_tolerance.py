@@ -4,7 +4,8 @@ explicit ground truth.
 
 For each tolerance the scene runs implicitly at ``--dt`` up to ``--end`` (NN = ψ;
 ``--energy condensed``: von Mises materials minimize their condensed energy; ``--energy
-scene``: the scene's own energies), then ``pnetsim compare`` measures the grid-mass IoU over
+scene``: the scene's own energies; ``--energy FILE.pt``: that network for every plastic
+material), then ``pnetsim compare`` measures the grid-mass IoU over
 time against the ground truth and the particle positions against the tightest tolerance's
 run (Δx units; the tightest: the first criterion's smallest tolerance). Printed: F₀
 iterations per step, cutbacks, wall seconds, IoU mean / min / final
@@ -62,7 +63,11 @@ def main() -> None:
     ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
     ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "volume"')
-    ap.add_argument("--energy", choices=("elastic", "condensed", "scene"), default="elastic")
+    ap.add_argument(
+        "--energy",
+        default="elastic",
+        help="elastic, condensed, scene, or a model file (.pt) for every plastic material",
+    )
     ap.add_argument(
         "--set",
         action="append",
@@ -71,6 +76,12 @@ def main() -> None:
         help="another [integrator] key for every implicit run (TOML value), e.g. regularize=all",
     )
     args = ap.parse_args()
+    model_file = None
+    if args.energy not in ("elastic", "condensed", "scene"):
+        model_file = Path(args.energy).resolve()
+        if model_file.suffix != ".pt" or not model_file.is_file():
+            ap.error(f"--energy: elastic, condensed, scene or an existing .pt file, not "
+                     f"{args.energy!r}")  # fmt: skip
     sets = {k: _toml_value(v) for k, _, v in (p.partition("=") for p in args.set)}
     import numpy as np
 
@@ -102,6 +113,11 @@ def main() -> None:
             for t in data["materials"].values():
                 if args.energy == "condensed" and t.get("plasticity") == "von_mises":
                     t["energy"] = "condensed"
+        elif model_file is not None:
+            data["materials"] = {
+                m: {**t, "energy": str(model_file)} if t.get("plasticity") else t
+                for m, t in base["materials"].items()
+            }
         suffix = "".join(f"_{k}-{v}" for k, v in sets.items())
         out = args.out / name / f"implicit_{criterion}_{tol:g}{suffix}"
         wall, stats = _run(data, args.scene, out)
