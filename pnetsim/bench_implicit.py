@@ -59,8 +59,9 @@ import subprocess
 import sys
 import tempfile
 import time
+import typing
 from pathlib import Path
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -166,13 +167,39 @@ def elastic_case(case: str, comm):
 
 
 def _overrides(pairs: list[str], config) -> dict:
-    """``KEY=VALUE`` pairs for ``[integrator]`` keys, typed like the field's default."""
+    """``KEY=VALUE`` pairs for ``[integrator]`` keys of ``config`` (an ``IntegratorConfig``),
+    typed like the field's default; a value outside a field's choices, or a key that is not
+    a number or a choice, is a ``ValueError`` (``nesting='"solve"'`` would otherwise run as
+    neither nesting's name)."""
+    hints = typing.get_type_hints(type(config))
     out = {}
     for pair in pairs:
         key, _, value = pair.partition("=")
-        default = getattr(config, key)
-        out[key] = type(default)(value)
+        if key not in hints or key in ("type", "gravity"):
+            settable = ", ".join(k for k in hints if k not in ("type", "gravity"))
+            raise ValueError(f"--set {pair!r}: not a settable [integrator] key ({settable})")
+        choices = typing.get_args(hints[key]) if typing.get_origin(hints[key]) is Literal else ()
+        if choices and value not in choices:
+            raise ValueError(f"--set {key}: one of {', '.join(choices)}, got {value!r}")
+        try:
+            out[key] = type(getattr(config, key))(value)
+        except ValueError:
+            raise ValueError(f"--set {key}: not a number: {value!r}") from None
     return out
+
+
+def check_sets(sets: list[str]) -> None:
+    """Validate ``--set`` pairs (``mu_s=F`` or ``[integrator]`` keys) before any worker runs:
+    a ``ValueError`` names the bad one."""
+    from pnetsim.config import IntegratorConfig
+
+    for pair in (p for p in sets if p.startswith("mu_s=")):
+        try:
+            if not float(pair.partition("=")[2]) >= 0.0:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"--set {pair!r}: mu_s is a factor ≥ 0 on μ") from None
+    _overrides([p for p in sets if not p.startswith("mu_s=")], IntegratorConfig())
 
 
 def random_like(model, config) -> Path:
@@ -397,6 +424,7 @@ def run_implicit_benchmark(
     petsc_args, sets = petsc_args or [], sets or []
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
+    check_sets(sets)
     rounds = [  # round after round over the cases: a slow minute hits every case alike
         [_launch(case, ranks, steps, energy, sets, petsc_args) for case in cases]
         for _ in range(repeat)

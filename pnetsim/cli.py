@@ -173,7 +173,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
     if args.what == "implicit":
-        from pnetsim.bench_implicit import DEFAULT_CASES, SCENES, run_implicit_benchmark
+        from pnetsim.bench_implicit import DEFAULT_CASES, SCENES, check_sets, run_implicit_benchmark
 
         cases = tuple(args.cases.split(",")) if args.cases else DEFAULT_CASES
         unknown = sorted(set(cases) - set(SCENES))
@@ -181,6 +181,10 @@ def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
             _fail(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(SCENES)}")
         if args.repeat < 1:
             _fail(f"--repeat: expected a positive count, got {args.repeat}")
+        try:
+            check_sets(args.set)
+        except ValueError as exc:
+            _fail(str(exc))
         run_implicit_benchmark(
             cases, args.ranks, args.steps, args.energy, petsc_args, args.set, args.repeat
         )

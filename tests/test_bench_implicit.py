@@ -7,6 +7,8 @@ from pnetsim.bench_implicit import (
     ROOT,
     SCENES,
     _load,
+    _overrides,
+    check_sets,
     elastic_case,
     random_like,
     split_worker_output,
@@ -173,3 +175,27 @@ def test_the_fixed_point_tail_counts_iterations_of_the_monitor(capsys):
     few = int(re.search(r"above the tolerance: (\d+)", out).group(1))
     very_few = int(re.search(r"DOFs above: (\d+)", out).group(1))
     assert n >= 41 and 0 <= few <= n and 0 <= very_few <= n  # at least one per step
+
+
+def test_set_overrides_are_typed_and_checked():
+    """--set values take their field's type; a value outside a field's choices (a quoted
+    '"solve"' once ran as neither nesting), an unknown key or a non-number is refused."""
+    from pnetsim.config import IntegratorConfig
+
+    config = IntegratorConfig()
+    got = _overrides(["nesting=solve", "tolerance=3e-2", "anderson_depth=2"], config)
+    assert got == {"nesting": "solve", "tolerance": 3e-2, "anderson_depth": 2}
+    assert isinstance(got["anderson_depth"], int)
+    for bad, why in [
+        ('nesting="solve"', "one of solve, newton"),
+        ("nestling=solve", "not a settable"),
+        ("gravity=0", "not a settable"),
+        ("tolerance=tight", "not a number"),
+        ("anderson_depth=2.5", "not a number"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            _overrides([bad], config)
+    check_sets(["mu_s=0.25", "criterion=velocity"])
+    for bad in ("mu_s=-1", "mu_s=much"):
+        with pytest.raises(ValueError, match="mu_s is a factor"):
+            check_sets([bad])
