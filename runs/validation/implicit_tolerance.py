@@ -12,7 +12,8 @@ iterations per step, cutbacks, wall seconds, IoU mean / min / final
 against the ground truth, mean / max position difference to the tightest run. The ground
 truth is an explicit run of the same scene at its own Δt, or in substeps at the explicit
 stability limit where that Δt is above it (``--reference DIR``; made here if DIR has none).
-``--set KEY=VALUE`` adds another ``[integrator]`` key to every implicit run.
+``--set KEY=VALUE`` adds another ``[integrator]`` key to every implicit run; ``--mu-s F``
+sets μ_s = F μ on every plastic material.
 
     .venv/bin/python runs/validation/implicit_tolerance.py --scene runs/sand2d.toml \\
         --reference out/tolerance/sand2d/explicit --end 0.3 --tolerances 1e-2,3e-3,1e-3
@@ -75,7 +76,15 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="another [integrator] key for every implicit run (TOML value), e.g. regularize=all",
     )
+    ap.add_argument(
+        "--mu-s",
+        type=float,
+        help="μ_s of every plastic material as a factor on its shear modulus (default: the "
+        "scene's, else μ)",
+    )
     args = ap.parse_args()
+    if args.mu_s is not None and not args.mu_s >= 0.0:
+        ap.error(f"--mu-s: a factor ≥ 0, not {args.mu_s}")
     model_file = None
     if args.energy not in ("elastic", "condensed", "scene"):
         model_file = Path(args.energy).resolve()
@@ -118,7 +127,15 @@ def main() -> None:
                 m: {**t, "energy": str(model_file)} if t.get("plasticity") else t
                 for m, t in base["materials"].items()
             }
+        if args.mu_s is not None:  # μ = E / (2 (1 + ν)), the scene's elastic constants
+            data["materials"] = {
+                m: {**t, "mu_s": args.mu_s * t["E"] / (2.0 * (1.0 + t["nu"]))}
+                if t.get("plasticity")
+                else t
+                for m, t in data.get("materials", base["materials"]).items()
+            }
         suffix = "".join(f"_{k}-{v}" for k, v in sets.items())
+        suffix += f"_mu_s-{args.mu_s:g}" if args.mu_s is not None else ""
         out = args.out / name / f"implicit_{criterion}_{tol:g}{suffix}"
         wall, stats = _run(data, args.scene, out)
         runs.append((criterion, tol, out, wall, stats))
@@ -126,7 +143,8 @@ def main() -> None:
     tight = runs[len(tols) - 1]
     print(
         f"{name}: implicit dt = {args.dt:g} s to t = {args.end:g} s, energy {args.energy}"
-        f"{''.join(f', {k} = {v!r}' for k, v in sets.items())}; "
+        f"{''.join(f', {k} = {v!r}' for k, v in sets.items())}"
+        f"{f', mu_s = {args.mu_s:g} mu' if args.mu_s is not None else ''}; "
         f"IoU against {ref}; positions against {tight[0]} tolerance {tight[1]:g}"
     )
     print(f"{'criterion':>10}{'tolerance':>10}{'F0/step':>9}{'cut':>5}{'wall s':>9}"
