@@ -7,7 +7,8 @@ K = (I − A/2)⁻¹, C = K (I + A/2), S = (C + I) Fⁿ:
     dF = ½ K dA S,   ∂Ψ/∂A = ½ Kᵀ P Sᵀ,
     ∂²Ψ/∂A² = JᵀHJ + ¼ (Q_cb K_da + Q_ad K_bc),  Q = Kᵀ P Sᵀ,  J[(ij),(ab)] = ½ K_ia S_bj,
 
-then projected to PSD (A-space), assembled with Fⁿ = I. Usage::
+then projected to PSD (A-space), assembled with Fⁿ = I (always the assembled Newton matrix:
+the script adds ``-pnetsim_matrix_free false``). Usage::
 
     .venv/bin/python bench/cayley_trial.py [--scene S] [--dt DT] [--steps N] [--linear]
         [--energy condensed|elastic] [PETSc options]
@@ -35,7 +36,8 @@ def main() -> None:
     args, petsc_args = parser.parse_known_args()
     import petsc4py
 
-    petsc4py.init([sys.argv[0], *petsc_args])
+    # the trial assembles its A-space blocks; the matrix-free operator would not see them
+    petsc4py.init([sys.argv[0], *petsc_args, "-pnetsim_matrix_free", "false"])
     import numpy as np
 
     from pnetsim import log
