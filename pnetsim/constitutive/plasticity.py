@@ -412,14 +412,20 @@ class VonMises(StVKHencky):
 
 
 @njit(cache=True)
-def _cc_principal(s0, s1, s2, d, logjp, mu, kappa, M, beta, xi, hard):
-    """Non-associative Cam-Clay return (Wolper et al. 2019, §5; 2D: s2 is ignored).
+def _cc_p0(logjp, kappa, xi):
+    """Consolidation pressure p₀ = κ(P0_FLOOR + sinh(ξ max(−log J_p, 0)))."""
+    return kappa * (P0_FLOOR + math.sinh(xi * max(-logjp, 0.0)))
+
+
+@njit(cache=True)
+def _cc_principal(s0, s1, s2, d, logjp, p0, mu, kappa, M, beta, hard):
+    """Non-associative Cam-Clay return (Wolper et al. 2019, §5; 2D: s2 is ignored), p₀ =
+    ``_cc_p0(logjp)``.
 
     Returns (changed, σ_new0, σ_new1, σ_new2, log_jp_new).
     """
     J = s0 * s1 * s2 if d == 3 else s0 * s1
     jc = max(J, J_MIN)
-    p0 = kappa * (P0_FLOOR + math.sinh(xi * max(-logjp, 0.0)))
     p = -0.5 * kappa * (jc * jc - 1.0)
     if p > p0 or p < -beta * p0:
         if p > p0:
@@ -480,12 +486,55 @@ def _cc_principal(s0, s1, s2, d, logjp, mu, kappa, M, beta, xi, hard):
 
 
 @njit(cache=True)
+def _cc_inside(F, q, d, p0, mu, kappa, M, beta):
+    """Whether ``_cc_principal`` would leave F[q] unchanged, from the invariants of F Fᵀ (no
+    SVD): J = det F, ‖dev b̄‖² = ‖b̄‖² − (tr b̄)²/d with b̄ = J^{−2/d} F Fᵀ. False also where
+    det F ≤ J_MIN, which the SVD path handles."""
+    if d == 2:
+        J = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
+    else:
+        J = (
+            F[q, 0, 0] * (F[q, 1, 1] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 1])
+            - F[q, 0, 1] * (F[q, 1, 0] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 0])
+            + F[q, 0, 2] * (F[q, 1, 0] * F[q, 2, 1] - F[q, 1, 1] * F[q, 2, 0])
+        )
+    if not J > J_MIN:
+        return False
+    p = -0.5 * kappa * (J * J - 1.0)
+    if p > p0 or p < -beta * p0:
+        return False
+    jm = J ** (-2.0 / d)
+    tr = 0.0
+    sq = 0.0
+    for i in range(d):
+        for j in range(i, d):
+            b = 0.0
+            for k in range(d):
+                b += F[q, i, k] * F[q, j, k]
+            b *= jm
+            if i == j:
+                tr += b
+                sq += b * b
+            else:
+                sq += 2.0 * b * b
+    coef = 0.5 * (6.0 - d) * (1.0 + 2.0 * beta)
+    ys = coef * mu * mu * (sq - tr * tr / d)
+    yp = M * M * (p + beta * p0) * (p - p0)
+    return ys + yp <= 0.0
+
+
+@njit(cache=True)
 def _cc_2d(F, state, tau, want_tau, mu, lam, kappa, M, beta, xi, hard):
     for q in range(F.shape[0]):
+        p0 = _cc_p0(state[q, 0], kappa, xi)
+        if _cc_inside(F, q, 2, p0, mu, kappa, M, beta):
+            if want_tau:
+                neo_hookean_tau_row(F, q, tau, mu, lam, True)
+            continue
         u00, u01, u10, u11, s0, s1, v00, v01, v10, v11 = svd2(
             F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1]
         )
-        ch, n0, n1, _, lj = _cc_principal(s0, s1, 1.0, 2, state[q, 0], mu, kappa, M, beta, xi, hard)
+        ch, n0, n1, _, lj = _cc_principal(s0, s1, 1.0, 2, state[q, 0], p0, mu, kappa, M, beta, hard)
         if ch:
             state[q, 0] = lj
             _write2(F, q, u00, u01, u10, u11, n0, n1, v00, v01, v10, v11)
@@ -496,9 +545,14 @@ def _cc_2d(F, state, tau, want_tau, mu, lam, kappa, M, beta, xi, hard):
 @njit(cache=True)
 def _cc_3d(F, state, tau, want_tau, mu, lam, kappa, M, beta, xi, hard):
     for q in range(F.shape[0]):
+        p0 = _cc_p0(state[q, 0], kappa, xi)
+        if _cc_inside(F, q, 3, p0, mu, kappa, M, beta):
+            if want_tau:
+                neo_hookean_tau_row(F, q, tau, mu, lam, True)
+            continue
         r = svd3_row(F, q)
         ch, n0, n1, n2, lj = _cc_principal(
-            r[9], r[10], r[11], 3, state[q, 0], mu, kappa, M, beta, xi, hard
+            r[9], r[10], r[11], 3, state[q, 0], p0, mu, kappa, M, beta, hard
         )
         if ch:
             state[q, 0] = lj

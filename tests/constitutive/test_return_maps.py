@@ -144,6 +144,25 @@ def test_cam_clay_tips(d: int) -> None:
         assert np.allclose(s[:, 0], ljp + np.log(J / J_tip), rtol=1e-12)
 
 
+@pytest.mark.parametrize("d", [2, 3])
+def test_cam_clay_leaves_exactly_the_states_inside_its_surface(d: int) -> None:
+    """The kernel decides "inside" from the invariants of F Fᵀ, without an SVD: F and h stay
+    bitwise where the (SVD-based) yield function is negative, move where it is positive, and
+    inverted F take the SVD path (J_MIN)."""
+    model = plastic_models(d)["cc_hardening"]
+    rng = np.random.default_rng(11)
+    F = mixed_deformations(model, rng, 4000, d)
+    F[:20] *= -1.0 if d == 3 else np.array([[-1.0, 0.0], [0.0, 1.0]])  # det F < 0
+    state = initial_states(model, F.shape[0], rng)
+    y = model.yield_function(F, state)
+    Z, s = apply(model, F, state)
+    kept = np.all(Z == F, axis=(1, 2)) & np.all(s == state, axis=1)
+    scale = np.abs(y[20:]).max()  # the inverted rows sit far outside
+    inside, outside = y < -1e-9 * scale, y > 1e-9 * scale
+    assert inside[20:].sum() > 500 and outside[20:].sum() > 500  # both sides sampled
+    assert kept[inside].all() and not kept[outside].any()
+
+
 # --------------------------------------------------------------------------- references
 
 
