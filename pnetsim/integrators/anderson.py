@@ -29,7 +29,7 @@ class Anderson:
 
     def reset(self) -> None:
         self._dF: list[np.ndarray] = []
-        self._dX: list[np.ndarray] = []
+        self._dXF: list[np.ndarray] = []  # ΔX + ΔF, the columns the update combines
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def mix(self, x: np.ndarray, phi: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
@@ -38,18 +38,23 @@ class Anderson:
         if self.depth == 0:
             return phi
         if self._last is not None:
-            self._dF.append(f - self._last[1])
-            self._dX.append(x - self._last[0])
+            df = f - self._last[1]
+            self._dF.append(df)
+            self._dXF.append((x - self._last[0]) + df)
             if len(self._dF) > self.depth:
                 self._dF.pop(0)
-                self._dX.pop(0)
+                self._dXF.pop(0)
         self._last = (x.copy(), f.copy())
         if not self._dF:
             return phi
+        m = len(self._dF)
         dF = np.stack(self._dF)
         WdF = dF if weight is None else dF * weight
-        gram = self.comm.allreduce(WdF @ dF.T, op=MPI.SUM)
-        rhs = self.comm.allreduce(WdF @ f, op=MPI.SUM)
-        gram += 1e-12 * max(np.trace(gram), 1e-300) * np.eye(len(self._dF))
-        gamma = np.linalg.solve(gram, rhs)
-        return phi - gamma @ (np.stack(self._dX) + dF)
+        local = np.empty((m, m + 1))
+        np.matmul(WdF, dF.T, out=local[:, :m])
+        np.matmul(WdF, f, out=local[:, m])
+        normal = self.comm.allreduce(local, op=MPI.SUM)  # [gram | rhs]: one reduction
+        gram = normal[:, :m]
+        gram += 1e-12 * max(np.trace(gram), 1e-300) * np.eye(m)
+        gamma = np.linalg.solve(gram, normal[:, m])
+        return phi - gamma @ np.stack(self._dXF)
