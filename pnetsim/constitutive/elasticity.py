@@ -135,7 +135,8 @@ def _hencky_energy_piola_3d(F, psi, P, mu, lam):
 
 
 @njit(cache=True)
-def _det(F, q, d):
+def det_row(F, q, d):
+    """det F[q] (``d`` = 2 or 3), by cofactors along the first row."""
     if d == 2:
         return F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
     return (
@@ -179,7 +180,7 @@ def neo_hookean_tau_row(F, q, out, mu, lam, borden):
         out[q, 0, 0], out[q, 0, 1], out[q, 1, 0], out[q, 1, 1] = a, b, b, c
         return
     kappa = 2.0 / 3.0 * mu + lam
-    jc = max(_det(F, q, d), J_MIN)
+    jc = max(det_row(F, q, d), J_MIN)
     trb = 0.0
     for i in range(d):
         for j in range(i, d):
@@ -227,7 +228,7 @@ def _neo_hookean_energy_piola(F, psi, P, mu, lam, borden):
     d = F.shape[1]
     kappa = 2.0 / 3.0 * mu + lam
     for q in range(F.shape[0]):
-        jc = max(_det(F, q, d), J_MIN)
+        jc = max(det_row(F, q, d), J_MIN)
         trc = 0.0
         for i in range(d):
             for j in range(d):

@@ -27,6 +27,7 @@ from pnetsim.constitutive.elasticity import (
     StVKHencky,
     check_batch,
     check_state,
+    det_row,
     neo_hookean_tau_row,
     tau_hencky2,
     tau_hencky3,
@@ -490,14 +491,7 @@ def _cc_inside(F, q, d, p0, mu, kappa, M, beta):
     """Whether ``_cc_principal`` would leave F[q] unchanged, from the invariants of F Fᵀ (no
     SVD): J = det F, ‖dev b̄‖² = ‖b̄‖² − (tr b̄)²/d with b̄ = J^{−2/d} F Fᵀ. False also where
     det F ≤ J_MIN, which the SVD path handles."""
-    if d == 2:
-        J = F[q, 0, 0] * F[q, 1, 1] - F[q, 0, 1] * F[q, 1, 0]
-    else:
-        J = (
-            F[q, 0, 0] * (F[q, 1, 1] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 1])
-            - F[q, 0, 1] * (F[q, 1, 0] * F[q, 2, 2] - F[q, 1, 2] * F[q, 2, 0])
-            + F[q, 0, 2] * (F[q, 1, 0] * F[q, 2, 1] - F[q, 1, 1] * F[q, 2, 0])
-        )
+    J = det_row(F, q, d)
     if not J > J_MIN:
         return False
     p = -0.5 * kappa * (J * J - 1.0)
