@@ -7,8 +7,8 @@ K = (I − A/2)⁻¹, C = K (I + A/2), S = (C + I) Fⁿ:
     dF = ½ K dA S,   ∂Ψ/∂A = ½ Kᵀ P Sᵀ,
     ∂²Ψ/∂A² = JᵀHJ + ¼ (Q_cb K_da + Q_ad K_bc),  Q = Kᵀ P Sᵀ,  J[(ij),(ab)] = ½ K_ia S_bj,
 
-then projected to PSD (A-space), assembled with Fⁿ = I (always the assembled Newton matrix:
-the script adds ``-pnetsim_matrix_free false``). Usage::
+then projected to PSD (A-space), handed to the operator and the matrix with Fⁿ = I (the
+potential's ``_stress_pair`` and ``_newton_blocks``). Usage::
 
     .venv/bin/python bench/cayley_trial.py [--scene S] [--dt DT] [--steps N] [--linear]
         [--energy condensed|elastic] [PETSc options]
@@ -36,12 +36,9 @@ def main() -> None:
     args, petsc_args = parser.parse_known_args()
     import petsc4py
 
-    # the trial assembles its A-space blocks; the matrix-free operator would not see them
-    petsc4py.init([sys.argv[0], *petsc_args, "-pnetsim_matrix_free", "false"])
+    petsc4py.init([sys.argv[0], *petsc_args])
     import numpy as np
 
-    from pnetsim import log
-    from pnetsim.assembly.deformation import scatter_stress
     from pnetsim.boundary import Walls
     from pnetsim.config import scene_from_dict
     from pnetsim.errors import SimulationError
@@ -86,51 +83,29 @@ def main() -> None:
             self._cay_for = self._cached
             return self.Fc
 
-        def gradient(self, snes, X, G):
-            with log.stage(log.ENERGY):
-                grid, sys_ = self.grid, self.system
-                self.evaluate(X)
-                Pa = 0.5 * np.swapaxes(self.K, 1, 2) @ self.P @ np.swapaxes(self.S, 1, 2)
-                eye = np.broadcast_to(np.eye(grid.dim), Pa.shape).copy()
-                slots = sys_.slots()
-                scatter_stress(
-                    np.ascontiguousarray(Pa),
-                    eye,
-                    self.p.vol0,
-                    self.dt,
-                    self.p.x,
-                    grid.inv_dx,
-                    sys_.origin,
-                    sys_.strides,
-                    sys_.node_slot,
-                    slots.contributions(),
-                )
-                slots.add_into(G)
-                g = G.getArray()
-                g += self.mass * (X.getArray(readonly=True) - self.v_star)
-                self.reaction = g.copy()
-                self._reaction_for = self._cached
-                g[self.fixed] = 0.0
-                self.evaluations["gradient"] += 1
+        def _stress_pair(self):
+            """(∂Ψ/∂A, I): the scatter then carries ∂Ψ/∂A itself."""
+            Pa = 0.5 * np.swapaxes(self.K, 1, 2) @ self.P @ np.swapaxes(self.S, 1, 2)
+            return np.ascontiguousarray(Pa), identities(Pa.shape)
 
-        def hessian(self, snes, X, J, P):
-            with log.stage(log.ASSEMBLY):
-                F = self.deform(X)
-                self.evaluate(X)
-                n, d = F.shape[0], F.shape[1]
-                H = np.empty((n, d * d, d * d))
-                for i, sl in self.groups:
-                    H[sl] = unprojected(self.energies[i], F[sl])
-                K, S = self.K, self.S
-                Jq = 0.5 * np.einsum("nia,nbj->nijab", K, S).reshape(n, d * d, d * d)
-                Ha = np.swapaxes(Jq, 1, 2) @ H @ Jq
-                Q = np.swapaxes(K, 1, 2) @ self.P @ np.swapaxes(S, 1, 2)
-                geo = 0.25 * (np.einsum("ncb,nda->nabcd", Q, K) + np.einsum("nad,nbc->nabcd", Q, K))
-                Ha += geo.reshape(n, d * d, d * d)
-                Ha = np.ascontiguousarray(project_spd(Ha))
-                eye = np.broadcast_to(np.eye(d), F.shape).copy()
-                self.system.assemble(Ha, eye, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
-                self.evaluations["hessian"] += 1
+        def _newton_blocks(self, X):
+            """(∂²Ψ/∂A², projected, I): the chain rule and its geometric term."""
+            F = self.deform(X)
+            self.evaluate(X)
+            n, d = F.shape[0], F.shape[1]
+            H = np.empty((n, d * d, d * d))
+            for i, sl in self.groups:
+                H[sl] = unprojected(self.energies[i], F[sl])
+            K, S = self.K, self.S
+            Jq = 0.5 * np.einsum("nia,nbj->nijab", K, S).reshape(n, d * d, d * d)
+            Ha = np.swapaxes(Jq, 1, 2) @ H @ Jq
+            Q = np.swapaxes(K, 1, 2) @ self.P @ np.swapaxes(S, 1, 2)
+            geo = 0.25 * (np.einsum("ncb,nda->nabcd", Q, K) + np.einsum("nad,nbc->nabcd", Q, K))
+            Ha += geo.reshape(n, d * d, d * d)
+            return np.ascontiguousarray(project_spd(Ha)), identities(F.shape)
+
+    def identities(shape):
+        return np.broadcast_to(np.eye(shape[1]), shape).copy()
 
     grid = grid_for_scene(scene)
     particles, _ = sample_particles(scene, grid)

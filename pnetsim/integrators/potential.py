@@ -141,10 +141,11 @@ class IncrementalPotential:
         with log.stage(log.ENERGY):
             grid, sys = self.grid, self.system
             self.evaluate(X)
+            P, Fn = self._stress_pair()
             slots = sys.slots()
             scatter_stress(
-                self.P,
-                self.p.F,
+                P,
+                Fn,
                 self.p.vol0,
                 self.dt,
                 self.p.x,
@@ -178,25 +179,36 @@ class IncrementalPotential:
             return
         self._assembled_into = P.handle
         with log.stage(log.ASSEMBLY):
-            grid, sys = self.grid, self.system
-            F = self.deform(X)
-            if len(self.groups) == 1:  # one material: its blocks as they are, no copy
-                H = self.energies[self.groups[0][0]].hessian(F)
-            else:
-                d2 = grid.dim * grid.dim
-                H = np.empty((F.shape[0], d2, d2))
-                for i, sl in self.groups:
-                    H[sl] = self.energies[i].hessian(F[sl])
+            H, Fn = self._newton_blocks(X)
             if self.operator is not None:
-                self.operator.set_particles(H, self.p.F, self.p.vol0, self.dt, self.p.x, self.fixed)
+                self.operator.set_particles(H, Fn, self.p.vol0, self.dt, self.p.x, self.fixed)
                 # a new state for PETSc: the preconditioner (Jacobi's diagonal) is rebuilt from
                 # these A_q, not kept from an earlier matrix on the same numbering
                 self.operator.mat.assemble()
             if P.getType() != PETSc.Mat.Type.PYTHON:
-                sys.assemble(H, self.p.F, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
+                self.system.assemble(H, Fn, self.p.vol0, self.dt, self.p.x, self._fixed_slots)
             if J != P and J.getType() != PETSc.Mat.Type.PYTHON:
                 J.assemble()  # -snes_mf_operator
             self.evaluations["hessian"] += 1
+
+    # ------------------------------------------------------------------------ kinematics
+    # What the scatter and the assembly see of F(v) = (I + A) Fⁿ, A = Δt Σ_i v_i ⊗ ∇w_i: the
+    # per-particle stress or blocks with respect to F, and the Fⁿ that carries them to A.
+    # A subclass with another F update returns its own pair (bench/cayley_trial.py).
+    def _stress_pair(self) -> tuple[np.ndarray, np.ndarray]:
+        """(∂Ψ/∂F of the last evaluation, Fⁿ): ∂Ψ/∂A = ∂Ψ/∂F Fⁿᵀ."""
+        return self.P, self.p.F
+
+    def _newton_blocks(self, X: PETSc.Vec) -> tuple[np.ndarray, np.ndarray]:
+        """(A_q = ∂²Ψ/∂F²₊ per particle at F(X), Fⁿ). Collective (F(X))."""
+        F = self.deform(X)
+        if len(self.groups) == 1:  # one material: its blocks as they are, no copy
+            return self.energies[self.groups[0][0]].hessian(F), self.p.F
+        d2 = self.grid.dim * self.grid.dim
+        H = np.empty((F.shape[0], d2, d2))
+        for i, sl in self.groups:
+            H[sl] = self.energies[i].hessian(F[sl])
+        return H, self.p.F
 
     def destroy(self) -> None:
         for vec in (self._light_global, self._light_local):
