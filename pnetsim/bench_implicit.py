@@ -172,12 +172,14 @@ def _overrides(pairs: list[str], config) -> dict:
     a number or a choice, is a ``ValueError`` (``nesting='"solve"'`` would otherwise run as
     neither nesting's name)."""
     hints = typing.get_type_hints(type(config))
+    settable = [k for k in hints if k not in ("type", "gravity")]  # not numbers or choices
     out = {}
     for pair in pairs:
         key, _, value = pair.partition("=")
-        if key not in hints or key in ("type", "gravity"):
-            settable = ", ".join(k for k in hints if k not in ("type", "gravity"))
-            raise ValueError(f"--set {pair!r}: not a settable [integrator] key ({settable})")
+        if key not in settable:
+            raise ValueError(
+                f"--set {pair!r}: not a settable [integrator] key ({', '.join(settable)})"
+            )
         choices = typing.get_args(hints[key]) if typing.get_origin(hints[key]) is Literal else ()
         if choices and value not in choices:
             raise ValueError(f"--set {key}: one of {', '.join(choices)}, got {value!r}")

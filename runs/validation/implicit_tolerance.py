@@ -95,6 +95,7 @@ def main() -> None:
     import numpy as np
 
     from pnetsim.analysis.compare import compare_runs
+    from pnetsim.constitutive.model import lame_parameters
 
     base = tomllib.loads(args.scene.read_text())
     base.setdefault("time", {})["end"] = args.end
@@ -127,9 +128,9 @@ def main() -> None:
                 m: {**t, "energy": str(model_file)} if t.get("plasticity") else t
                 for m, t in base["materials"].items()
             }
-        if args.mu_s is not None:  # μ = E / (2 (1 + ν)), the scene's elastic constants
+        if args.mu_s is not None:  # μ from the scene's elastic constants
             data["materials"] = {
-                m: {**t, "mu_s": args.mu_s * t["E"] / (2.0 * (1.0 + t["nu"]))}
+                m: {**t, "mu_s": args.mu_s * lame_parameters(t["E"], t["nu"])[0]}
                 if t.get("plasticity")
                 else t
                 for m, t in data.get("materials", base["materials"]).items()
