@@ -218,25 +218,21 @@ def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
 
 
 @njit(cache=True, inline="always")
-def _project2(A):
-    """A ← nearest PSD of the symmetric 2×2 A (closed form)."""
-    a, b, c = A[0, 0], A[0, 1], A[1, 1]
+def _project2(a, b, c):
+    """The nearest PSD matrix to the symmetric 2×2 [[a, b], [b, c]] (closed form): (a, b, c)."""
     if a >= 0.0 and c >= 0.0 and a * c - b * b >= 0.0:
-        return
+        return a, b, c
     m = 0.5 * (a + c)
     r = math.hypot(0.5 * (a - c), b)
     e1 = m + r
     if e1 <= 0.0:
-        A[0, 0] = A[0, 1] = A[1, 0] = A[1, 1] = 0.0
-        return
+        return 0.0, 0.0, 0.0
     e2 = m - r
     if e2 >= 0.0:  # already PSD (the minor test above lost to round-off)
-        return
+        return a, b, c
     # e1 × projector onto its eigenvector: e1 (A − e2 I)/(e1 − e2).
     f = e1 / (2.0 * r)
-    A[0, 0] = f * (a - e2)
-    A[1, 1] = f * (c - e2)
-    A[0, 1] = A[1, 0] = f * b
+    return f * (a - e2), f * b, f * (c - e2)
 
 
 @njit(cache=True, inline="always")
@@ -331,34 +327,58 @@ def _assemble(U, V, A, ls, la, d, M, T, out, q):
 
 
 @njit(cache=True, inline="always")
-def _load_svd(F, q, d, U, V, sig):
-    """U, σ, V ← the rotation-signed SVD of F[q] (``d`` literal, so the copies unroll)."""
-    if d == 2:
-        r2 = svd2(F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1])
-        U[0, 0], U[0, 1], U[1, 0], U[1, 1] = r2[0], r2[1], r2[2], r2[3]
-        sig[0], sig[1] = r2[4], r2[5]
-        V[0, 0], V[0, 1], V[1, 0], V[1, 1] = r2[6], r2[7], r2[8], r2[9]
-    else:
-        r3 = svd3_row(F, q)
-        for i in range(3):
-            for j in range(3):
-                U[i, j] = r3[3 * i + j]
-                V[i, j] = r3[12 + 3 * i + j]
-            sig[i] = r3[9 + i]
+def _finish_2d(r, A, ls, la, project, out, q):
+    """out[q] ← M K Mᵀ in 2D, in scalars: K's modes are the diagonal ones D_a = vec(u_a v_aᵀ)
+    (weights A, projected to PSD if ``project``) and the pair's s, a = vec(u₀v₁ᵀ ± u₁v₀ᵀ)
+    (weights λₛ/2, λₐ/2, clamped at 0), so H = Σ_ab A_ab D_a D_bᵀ + ½λₛ s sᵀ + ½λₐ a aᵀ.
+    ``r`` is ``svd2``'s tuple (U row-major, σ, V row-major)."""
+    u00, u01, u10, u11, v00, v01, v10, v11 = r[0], r[1], r[2], r[3], r[6], r[7], r[8], r[9]
+    a00, a01, a11, hs, ha = A[0, 0], A[0, 1], A[1, 1], 0.5 * ls[0], 0.5 * la[0]
+    if project:
+        a00, a01, a11 = _project2(a00, a01, a11)
+        hs, ha = max(hs, 0.0), max(ha, 0.0)
+    d0 = (u00 * v00, u00 * v10, u10 * v00, u10 * v10)
+    d1 = (u01 * v01, u01 * v11, u11 * v01, u11 * v11)
+    m01 = (u00 * v01, u00 * v11, u10 * v01, u10 * v11)
+    m10 = (u01 * v00, u01 * v10, u11 * v00, u11 * v10)
+    for p in range(4):
+        e0 = a00 * d0[p] + a01 * d1[p]
+        e1 = a01 * d0[p] + a11 * d1[p]
+        sp, ap = hs * (m01[p] + m10[p]), ha * (m01[p] - m10[p])
+        for c in range(p, 4):
+            v = e0 * d0[c] + e1 * d1[c] + sp * (m01[c] + m10[c]) + ap * (m01[c] - m10[c])
+            out[q, p, c] = v
+            out[q, c, p] = v
 
 
 @njit(cache=True, inline="always")
-def _project_and_assemble(d, project, U, V, A, W, ls, la, M, T, out, q):
-    """Clamp A's and the pair eigenvalues at 0 (``project``), then out[q] ← M K Mᵀ."""
+def _svd_2d(F, q, sig):
+    """``svd2`` of F[q]; σ also into ``sig`` (the principal functions read it)."""
+    r = svd2(F[q, 0, 0], F[q, 0, 1], F[q, 1, 0], F[q, 1, 1])
+    sig[0], sig[1] = r[4], r[5]
+    return r
+
+
+@njit(cache=True, inline="always")
+def _load_svd3(F, q, U, V, sig):
+    """U, σ, V ← the rotation-signed SVD of the 3×3 F[q]."""
+    r3 = svd3_row(F, q)
+    for i in range(3):
+        for j in range(3):
+            U[i, j] = r3[3 * i + j]
+            V[i, j] = r3[12 + 3 * i + j]
+        sig[i] = r3[9 + i]
+
+
+@njit(cache=True, inline="always")
+def _finish_3d(project, U, V, A, W, ls, la, M, T, out, q):
+    """Clamp A's and the pair eigenvalues at 0 (``project``), then out[q] ← M K Mᵀ (3D)."""
     if project:
-        if d == 2:
-            _project2(A)
-        else:
-            _project3(A, W)
-        for k in range(d * (d - 1) // 2):
+        _project3(A, W)
+        for k in range(3):
             ls[k] = max(ls[k], 0.0)
             la[k] = max(la[k], 0.0)
-    _assemble(U, V, A, ls, la, d, M, T, out, q)
+    _assemble(U, V, A, ls, la, 3, M, T, out, q)
 
 
 @njit(cache=True)
@@ -366,14 +386,14 @@ def _hencky_batch(F, out, mu, lam, smin, project):
     U, V, A, W, sig, ls, la, M, T = _scratch()
     if F.shape[1] == 2:  # a literal d per loop, so the small loops unroll
         for q in range(F.shape[0]):
-            _load_svd(F, q, 2, U, V, sig)
+            r = _svd_2d(F, q, sig)
             _hencky_principal(sig, 2, mu, lam, smin, A, ls, la)
-            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
+            _finish_2d(r, A, ls, la, project, out, q)
     else:
         for q in range(F.shape[0]):
-            _load_svd(F, q, 3, U, V, sig)
+            _load_svd3(F, q, U, V, sig)
             _hencky_principal(sig, 3, mu, lam, smin, A, ls, la)
-            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)
+            _finish_3d(project, U, V, A, W, ls, la, M, T, out, q)
 
 
 @njit(cache=True)
@@ -381,14 +401,14 @@ def _neo_hookean_batch(F, out, mu, lam, jmin, borden, project):
     U, V, A, W, sig, ls, la, M, T = _scratch()
     if F.shape[1] == 2:
         for q in range(F.shape[0]):
-            _load_svd(F, q, 2, U, V, sig)
+            r = _svd_2d(F, q, sig)
             _neo_hookean_principal(sig, 2, mu, lam, jmin, borden, A, ls, la)
-            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
+            _finish_2d(r, A, ls, la, project, out, q)
     else:
         for q in range(F.shape[0]):
-            _load_svd(F, q, 3, U, V, sig)
+            _load_svd3(F, q, U, V, sig)
             _neo_hookean_principal(sig, 3, mu, lam, jmin, borden, A, ls, la)
-            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)
+            _finish_3d(project, U, V, A, W, ls, la, M, T, out, q)
 
 
 @njit(cache=True)
@@ -426,13 +446,13 @@ def radial_return_hessian_batch(F, radius, k, out, mu, lam, smin, project):
     yield radius ``radius[q]`` (log strain) and hardening ratio ``k``, PSD-projected if
     ``project``. Scratch is allocated once per call."""
     U, V, A, W, sig, ls, la, M, T = _scratch()
-    d = F.shape[1]
-    for q in range(F.shape[0]):
-        if d == 2:
-            _load_svd(F, q, 2, U, V, sig)
+    if F.shape[1] == 2:
+        for q in range(F.shape[0]):
+            r = _svd_2d(F, q, sig)
             _radial_return_principal(sig, 2, mu, lam, smin, radius[q], k, A, ls, la)
-            _project_and_assemble(2, project, U, V, A, W, ls, la, M, T, out, q)
-        else:
-            _load_svd(F, q, 3, U, V, sig)
+            _finish_2d(r, A, ls, la, project, out, q)
+    else:
+        for q in range(F.shape[0]):
+            _load_svd3(F, q, U, V, sig)
             _radial_return_principal(sig, 3, mu, lam, smin, radius[q], k, A, ls, la)
-            _project_and_assemble(3, project, U, V, A, W, ls, la, M, T, out, q)
+            _finish_3d(project, U, V, A, W, ls, la, M, T, out, q)
