@@ -21,3 +21,8 @@ class SceneError(PnetsimError, ValueError):
 
 class SimulationError(PnetsimError):
     """A run cannot continue (unstable step, particle left the domain, NaN, ...)."""
+
+
+class OptionsError(PnetsimError):
+    """PETSc refused a command-line option's value (a type it does not have, a number that is
+    not one, more processes per axis than the job has)."""

@@ -20,6 +20,8 @@ import numba as nb
 import numpy as np
 from petsc4py import PETSc
 
+from pnetsim.petsc_options import configure
+
 STENCIL_WIDTH = 2
 
 
@@ -89,8 +91,10 @@ class Grid:
         )
         if options_prefix:
             da.setOptionsPrefix(options_prefix)
-        da.setFromOptions()  # -da_processors_x/y/z, -da_view, ...
-        da.setUp()
+        ranks = da.getComm().getSize()
+        hint = f"check the -da_* options and the {ranks} rank(s) against {self.nodes} nodes"
+        configure(da.setFromOptions, "grid", hint)  # -da_processors_x/y/z, -da_view, ...
+        configure(da.setUp, "grid", hint)
         size = [c * self.dx for c in self.cells]
         bounds = [v for s in size for v in (0.0, s)]
         da.setUniformCoordinates(*bounds)

@@ -225,3 +225,30 @@ def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_their
     with petsc_options(snes_monitor=""):
         run(_falling_block(0.008), tmp / "explicit", comm)
     check(["-snes_monitor"], "explicit")
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"snes_type": "newtonlss"}, "implicit solver: Unable to find requested SNES type"),
+        ({"ksp_rtol": "abc"}, "implicit solver: Input string abc has no numeric value"),
+        ({"robust_pc_type": "gamgg"}, "robust linear solver: Unable to find requested PC type"),
+        ({"da_processors_x": "5"}, "could not set up the grid: Too many processors in X"),
+    ],
+)
+def test_a_petsc_option_petsc_refuses_stops_every_rank_before_the_run_writes(
+    shared_dir, options, message
+):
+    """A value PETSc refuses is an OptionsError on every rank alike (so the CLI prints one line
+    and no rank is left in a collective), naming what was being set up and PETSc's reason;
+    the run directory is never created."""
+    from pnetsim.errors import OptionsError
+
+    implicit = _falling_block(0.008)
+    implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
+    out = shared_dir / "refused"
+    with petsc_options(**options), pytest.raises(OptionsError) as info:
+        Simulation(scene_from_dict(implicit), out, MPI.COMM_WORLD, progress="none")
+    assert message in str(info.value) and "\n" not in str(info.value), info.value
+    assert_all_ranks(not out.exists(), "no run directory")

@@ -62,6 +62,7 @@ from pnetsim.integrators.base import ParticleGridStages
 from pnetsim.integrators.energy import CondensedEnergy, ElasticEnergy, RelaxedEnergy
 from pnetsim.integrators.potential import IncrementalPotential
 from pnetsim.particles import ParticleSet
+from pnetsim.petsc_options import configure, petsc_reason
 
 _R = PETSc.SNES.ConvergedReason
 REASONS = {v: k for k, v in vars(_R).items() if isinstance(v, int) and not k.startswith("_")}
@@ -283,7 +284,9 @@ class ImplicitIntegrator(ParticleGridStages):
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
             _default_options("", GAMG_DEFAULTS)
         self.potential.lag_per_step = opts.getBool(LAG_OPTION, self.relaxed)
-        snes.setFromOptions()
+        configure(
+            snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
+        )
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
@@ -406,7 +409,9 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=KSP_RTOL, max_it=2000)
         ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        ksp.setFromOptions()
+        configure(
+            ksp.setFromOptions, "robust linear solver", f"check its -{ROBUST_PREFIX}* options"
+        )
         return ksp
 
     # ------------------------------------------------------------------------------ stages
@@ -637,7 +642,8 @@ class ImplicitIntegrator(ParticleGridStages):
         except PETSc.Error as exc:  # a PETSc failure, not a convergence one: no retry
             raise SimulationError(
                 f"step {self.step_index + 1}: PETSc failed inside the implicit solve at "
-                f"dt = {dt:g} s ({exc}); rerun with -snes_view or -ksp_view for its settings"
+                f"dt = {dt:g} s: {petsc_reason(exc)}; rerun with -snes_view or -ksp_view for "
+                f"its settings"
             ) from exc
         except StepFailure as failure:
             if guess == "previous":

@@ -413,8 +413,11 @@ def test_a_petsc_error_in_the_solve_stops_naming_the_step():
         raise PETSc.Error(60)  # PETSC_ERR_ARG_SIZ, as a resized operator would raise
 
     imp._snes_solve = broken
-    with pytest.raises(SimulationError, match=r"step 2: PETSc failed inside the implicit solve"):
+    with pytest.raises(SimulationError) as info:
         imp.step(scene.integrator.dt)
+    assert "step 2: PETSc failed inside the implicit solve at dt = 0.005 s: PETSc error 60;" in str(
+        info.value
+    )
     assert imp.step_index == 1
     imp.destroy()
 

@@ -1,0 +1,39 @@
+"""PETSc's options database read with errors for people (``pnetsim.errors.OptionsError``).
+
+A value PETSc refuses raises ``petsc4py.PETSc.Error`` whose text is PETSc's traceback: an error
+code, then ``[rank] Function() at file:line`` frames and PETSc's own message lines. Users see
+the last message line (the most specific: "Unable to find requested KSP type cgg") and what
+was being set up, on one line.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+
+from petsc4py import PETSc
+
+from pnetsim.errors import OptionsError
+
+_RANK = re.compile(r"^\[\d+\]\s*")
+_FRAME = re.compile(r"^\w+\(\) at \S+:\d+$")  # "SNESSetType() at .../snes.c:5121"
+
+
+def petsc_reason(exc: PETSc.Error) -> str:
+    """PETSc's own last message line in ``exc`` (its rank prefix and traceback frames dropped)
+    and the error code: "Unable to find requested KSP type cgg (PETSc error 86)"."""
+    lines = [_RANK.sub("", line).strip() for line in str(exc).splitlines()[1:]]
+    text = [line for line in lines if line and not _FRAME.match(line)]
+    return f"{text[-1]} (PETSc error {exc.ierr})" if text else f"PETSc error {exc.ierr}"
+
+
+def configure(call: Callable[[], object], what: str, hint: str) -> None:
+    """``call()`` (``setFromOptions``, ``setUp``); where PETSc refuses, an ``OptionsError``
+    naming ``what`` was being set up, PETSc's reason and ``hint``. Collective like ``call``:
+    the options database is the same on every rank, so every rank raises alike."""
+    try:
+        call()
+    except PETSc.Error as exc:
+        raise OptionsError(
+            f"PETSc could not set up the {what}: {petsc_reason(exc)}; {hint}"
+        ) from None
