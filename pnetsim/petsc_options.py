@@ -37,3 +37,16 @@ def configure(call: Callable[[], object], what: str, hint: str) -> None:
         raise OptionsError(
             f"PETSc could not set up the {what}: {petsc_reason(exc)}; {hint}"
         ) from None
+
+
+def option_bool(name: str, default: bool) -> bool:
+    """The logical PETSc option ``-name`` (PETSc's spellings: true/false, yes/no, on/off, 1/0;
+    given bare, true), ``default`` where it is not set; any other value is an ``OptionsError``
+    naming the option and the value."""
+    opts = PETSc.Options()
+    try:
+        return opts.getBool(name, default)
+    except PETSc.Error:
+        raise OptionsError(
+            f"-{name}: must be true or false, got {opts.getString(name)!r}"
+        ) from None

@@ -55,6 +55,7 @@ def test_existing_run_is_not_overwritten_without_force(tmp_path):
         (["--dt", "1"], "integrator.dt: dt = 1 s exceeds the explicit stability limit"),
         (["--end-time", "-1"], "--end-time: must be > 0"),
         (["--integrator", "implicit", "-ksp_type", "cgg"], "Unable to find requested KSP type"),
+        (["--integrator", "implicit", "-pnetsim_matrix_free", "maybe"], "got 'maybe'"),
     ],
 )
 def test_bad_runs_fail_with_one_line_and_write_nothing(tmp_path, args, message):

@@ -235,6 +235,7 @@ def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_their
         ({"ksp_rtol": "abc"}, "implicit solver: Input string abc has no numeric value"),
         ({"robust_pc_type": "gamgg"}, "robust linear solver: Unable to find requested PC type"),
         ({"da_processors_x": "5"}, "could not set up the grid: Too many processors in X"),
+        ({"pnetsim_jacobian_per_step": "3"}, "-pnetsim_jacobian_per_step: must be true or false"),
     ],
 )
 def test_a_petsc_option_petsc_refuses_stops_every_rank_before_the_run_writes(

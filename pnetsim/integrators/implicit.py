@@ -62,7 +62,7 @@ from pnetsim.integrators.base import ParticleGridStages
 from pnetsim.integrators.energy import CondensedEnergy, ElasticEnergy, RelaxedEnergy
 from pnetsim.integrators.potential import IncrementalPotential
 from pnetsim.particles import ParticleSet
-from pnetsim.petsc_options import configure, petsc_reason
+from pnetsim.petsc_options import configure, option_bool, petsc_reason
 
 _R = PETSc.SNES.ConvergedReason
 REASONS = {v: k for k, v in vars(_R).items() if isinstance(v, int) and not k.startswith("_")}
@@ -225,7 +225,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self._acc_mom, self._acc_mom_local = grid.create_global(), grid.create_local()
         self._acc, self._acc_local = grid.create_global(), grid.create_local()
         self._one_newton = False
-        self.matrix_free = PETSc.Options().getBool(
+        self.matrix_free = option_bool(
             MATRIX_FREE_OPTION, self.implicit_cfl() <= MATRIX_FREE_CFL[grid.dim]
         )
         self.system = ActiveSystem(grid, assembled=not self.matrix_free)
@@ -283,7 +283,7 @@ class ImplicitIntegrator(ParticleGridStages):
         else:
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
             _default_options("", GAMG_DEFAULTS)
-        self.potential.lag_per_step = opts.getBool(LAG_OPTION, self.relaxed)
+        self.potential.lag_per_step = option_bool(LAG_OPTION, self.relaxed)
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
@@ -323,7 +323,7 @@ class ImplicitIntegrator(ParticleGridStages):
         for e in self.energies:
             if e.relaxed:
                 e.hessian_kind = hessian
-        self._monitor = opts.getBool(MONITOR_OPTION, False)
+        self._monitor = option_bool(MONITOR_OPTION, False)
         return snes
 
     def _attach_system(self) -> None:
