@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pnetsim.errors import PnetsimError
 from pnetsim.nn.ranges import TrainingRanges, default_ranges, ranges_from_run
 from pnetsim.nn.torchscript import load_energy, make_metadata, save_energy
 from pnetsim.nn.training import (
@@ -66,30 +67,58 @@ def plot_curves(history: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _bounded(kind: type, low: float, high: float | None = None, closed: bool = True):
+    """An argparse type: ``kind`` (int or float) in [low, high) (``closed``) or (low, high)."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if value < low or (value == low and not closed) or (high is not None and value >= high):
+            where = f"{'[' if closed else '('}{low:g}, {'∞' if high is None else f'{high:g}'})"
+            raise argparse.ArgumentTypeError(f"must be in {where}, got {text}")
+        return value
+
+    return parse
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     d = TrainConfig()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    count, positive = _bounded(int, 1), _bounded(float, 0.0, closed=False)
     p.add_argument("--scene", required=True, help="scene file (TOML) describing the material")
     p.add_argument("--material", required=True, help="name of its [materials.NAME] table")
     p.add_argument("--out", required=True, help="model file to write (.pt)")
-    p.add_argument("--hidden", type=int, default=d.hidden, help="MLP width")
-    p.add_argument("--layers", type=int, default=d.layers, help="hidden layers")
+    p.add_argument("--hidden", type=count, default=d.hidden, help="MLP width")
+    p.add_argument("--layers", type=count, default=d.layers, help="hidden layers")
     p.add_argument("--activation", default=d.activation, choices=("softplus", "tanh", "silu"))
-    p.add_argument("--samples", type=int, default=d.samples, help="training + held-out pairs")
-    p.add_argument("--holdout", type=float, default=d.holdout, help="held-out fraction")
-    p.add_argument("--box", type=float, help="log-stretch box of F around F0 (±)")
-    p.add_argument("--rotation-box", type=float, help="relative rotation angles (±rad)")
+    p.add_argument(
+        "--samples", type=_bounded(int, 100), default=d.samples, help="training + held-out pairs"
+    )
+    p.add_argument(
+        "--holdout", type=_bounded(float, 0.0, 1.0, closed=False), default=d.holdout,
+        help="held-out fraction",
+    )  # fmt: skip
+    p.add_argument("--box", type=positive, help="log-stretch box of F around F0 (±)")
+    p.add_argument(
+        "--rotation-box", type=_bounded(float, 0.0), help="relative rotation angles (±rad)"
+    )
     p.add_argument("--log-stretch-range", type=float, nargs=2, metavar=("LO", "HI"))
     p.add_argument("--range-from", help="take the ranges from a run's particles.h5")
-    p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--batch", type=int, default=d.batch)
-    p.add_argument("--lr", type=float, default=d.lr, help="initial learning rate (Adam)")
-    p.add_argument("--lr-final", type=float, default=d.lr_final, help="cosine schedule's end")
-    p.add_argument("--patience", type=int, default=d.patience, help="early-stopping epochs")
+    p.add_argument("--epochs", type=count, default=d.epochs)
+    p.add_argument("--batch", type=count, default=d.batch)
+    p.add_argument("--lr", type=positive, default=d.lr, help="initial learning rate (Adam)")
+    p.add_argument("--lr-final", type=positive, default=d.lr_final, help="cosine schedule's end")
+    p.add_argument("--patience", type=count, default=d.patience, help="early-stopping epochs")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--tangent", type=float, default=d.tangent, help="Sobolev term weight")
-    p.add_argument("--device", default="auto", help="auto (CUDA if present), cpu or cuda")
-    p.add_argument("--threads", type=int, default=d.threads, help="torch threads")
+    p.add_argument(
+        "--tangent", type=_bounded(float, 0.0), default=d.tangent, help="Sobolev term weight"
+    )
+    p.add_argument(
+        "--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto: CUDA if present"
+    )
+    p.add_argument("--threads", type=count, default=d.threads, help="torch threads")
     p.add_argument("--return-mapping", help="learned δγ model for neo_hookean + von_mises")
     p.add_argument(
         "--set",
@@ -99,7 +128,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="override a key of the material table (VALUE in TOML; KEY= removes it)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.log_stretch_range and not args.log_stretch_range[0] < args.log_stretch_range[1]:
+        p.error(f"--log-stretch-range: LO < HI, got {args.log_stretch_range}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: this torch has no CUDA device (use cpu or auto)")
+    args.error = p.error
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,15 +145,27 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {}
     for item in args.set:
         key, _, value = item.partition("=")
-        overrides[key.strip()] = tomllib.loads(f"v = {value}")["v"] if value.strip() else None
-    material, index = scene_material(args.scene, args.material, overrides, **kwargs)
+        try:
+            overrides[key.strip()] = tomllib.loads(f"v = {value}")["v"] if value.strip() else None
+        except tomllib.TOMLDecodeError:
+            args.error(f'--set {item}: VALUE must be a TOML value (3e5, true, "text")')
+    try:  # what the inputs say, before any training: each error names its file or key
+        material, index = scene_material(args.scene, args.material, overrides, **kwargs)
+    except tomllib.TOMLDecodeError as exc:
+        args.error(f"{args.scene}: not a TOML scene file ({exc})")
+    except OSError as exc:
+        args.error(f"{args.scene}: {exc.strerror or exc}")
+    except (PnetsimError, ValueError, KeyError) as exc:
+        args.error(f"{args.scene}: {exc}")
     ranges = default_ranges(material)
     box = args.box if args.box is not None else ranges.box
+    how = "material defaults (pnetsim.nn.ranges)"
     if args.range_from:
-        ranges = ranges_from_run(args.range_from, material, index, box)
+        try:
+            ranges = ranges_from_run(args.range_from, material, index, box)
+        except (OSError, KeyError, ValueError) as exc:
+            args.error(f"--range-from {args.range_from}: not a run's particles.h5 ({exc})")
         how = f"from {args.range_from} (0.1-99.9 percentiles)"
-    else:
-        how = "material defaults (pnetsim.nn.ranges)"
     if args.log_stretch_range:
         ranges = TrainingRanges(tuple(args.log_stretch_range), box, ranges.hardening)
         how = "--log-stretch-range"

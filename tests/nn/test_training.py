@@ -86,3 +86,50 @@ def test_principal_log_stretches_are_the_logs_of_the_singular_values(dim):
     expected = np.log(np.maximum(np.linalg.svd(F, compute_uv=False), 1e-6))
     np.testing.assert_allclose(np.sort(principal_log_stretches(F), 1), np.sort(expected, 1),
                                rtol=0, atol=1e-12)  # fmt: skip
+
+
+def _training_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "train" / "plasticitynet.py"
+    spec = importlib.util.spec_from_file_location("plasticitynet_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--scene", "runs/nonexist.toml"], "runs/nonexist.toml: No such file or directory"),
+        (["--scene", "README.md"], "README.md: not a TOML scene file"),
+        (["--set", "nu=0.7"], "materials.sand.nu: Poisson's ratio must be in (-1, 0.5)"),
+        (["--set", "nu=abc"], "--set nu=abc: VALUE must be a TOML value"),
+        (["--epochs", "0"], "argument --epochs: must be in [1, ∞), got 0"),
+        (["--holdout", "1.5"], "argument --holdout: must be in (0, 1), got 1.5"),
+        (["--samples", "3"], "argument --samples: must be in [100, ∞)"),
+        (["--log-stretch-range", "0.1", "-0.1"], "--log-stretch-range: LO < HI"),
+        (["--range-from", "README.md"], "--range-from README.md: not a run's particles.h5"),
+    ],
+)
+def test_the_training_script_refuses_bad_inputs_before_training(tmp_path, capsys, args, message):
+    """Each bad input stops the script with argparse's exit code 2 and one line naming it, and
+    no model file is written (so nothing is trained for nothing)."""
+    import os
+    from pathlib import Path
+
+    script = _training_script()
+    base = {"--scene": "runs/sand2d.toml", "--material": "sand", "--out": str(tmp_path / "m.pt")}
+    argv = [x for key, value in base.items() if key not in args for x in (key, value)] + args
+    cwd = os.getcwd()
+    os.chdir(Path(__file__).resolve().parents[2])
+    try:
+        with pytest.raises(SystemExit) as info:
+            script.main(argv)
+    finally:
+        os.chdir(cwd)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert not (tmp_path / "m.pt").exists()
