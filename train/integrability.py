@@ -24,6 +24,7 @@ import sys
 
 import numpy as np
 
+from pnetsim.errors import PnetsimError
 from pnetsim.nn.ranges import default_ranges
 from pnetsim.nn.training import STRESS_FLOOR, scene_material, small_rotations
 
@@ -121,7 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tangent", type=int, default=0, metavar="N", help="also the tangent bound")
     args = p.parse_args(argv)
-    m, _ = scene_material(args.scene, args.material)
+    try:
+        m, _ = scene_material(args.scene, args.material)
+    except PnetsimError as exc:
+        p.error(str(exc))
     print(f"{args.scene} [{args.material}]: best degree-{args.degree} polynomial energy per F0")
     for box in args.boxes:
         e = bound(m, box, args.points, args.per_point, args.degree, args.seed)

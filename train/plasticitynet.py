@@ -151,12 +151,8 @@ def main(argv: list[str] | None = None) -> int:
             args.error(f'--set {item}: VALUE must be a TOML value (3e5, true, "text")')
     try:  # what the inputs say, before any training: each error names its file or key
         material, index = scene_material(args.scene, args.material, overrides, **kwargs)
-    except tomllib.TOMLDecodeError as exc:
-        args.error(f"{args.scene}: not a TOML scene file ({exc})")
-    except OSError as exc:
-        args.error(f"{args.scene}: {exc.strerror or exc}")
-    except (PnetsimError, ValueError, KeyError) as exc:
-        args.error(f"{args.scene}: {exc}")
+    except PnetsimError as exc:
+        args.error(str(exc))
     ranges = default_ranges(material)
     box = args.box if args.box is not None else ranges.box
     how = "material defaults (pnetsim.nn.ranges)"

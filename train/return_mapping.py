@@ -19,29 +19,26 @@ import argparse
 import json
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from pnetsim.constitutive import parse_material
+from pnetsim.errors import PnetsimError
 from pnetsim.nn.return_mapping import (
     ReturnMappingNet,
     load_return_mapping,
     return_mapping_metadata,
     save_return_mapping,
 )
+from pnetsim.nn.training import scene_material
 
 TARGET_MEDIAN = 1e-3
 
 
 def learned_material(scene: str, name: str):
-    data = tomllib.loads(Path(scene).read_text())
-    table = dict(data["materials"][name])
-    table["elasticity"] = "neo_hookean"
-    table.pop("hardening_modulus", None)
-    return parse_material(name, table, len(data["domain"]["size"]))
+    """The scene's material ``name`` on Neo-Hookean, without hardening (``scene_material``)."""
+    return scene_material(scene, name, {"elasticity": "neo_hookean", "hardening_modulus": None})[0]
 
 
 def sample_sigma(rng, n, dim, log_j_range, box):
@@ -73,7 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    m = learned_material(args.scene, args.material)
+    try:
+        m = learned_material(args.scene, args.material)
+    except PnetsimError as exc:
+        p.error(str(exc))
     sig = sample_sigma(rng, args.samples, m.dim, args.log_j_range, args.box)
     sig = sig[m.yield_principal(sig) > 0.0]
     n_val = len(sig) // 10

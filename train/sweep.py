@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pnetsim.errors import PnetsimError
 from pnetsim.nn.ranges import default_ranges
 from pnetsim.nn.training import TrainConfig, gradient_cost_us, scene_material, train
 
@@ -28,7 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=40000)
     p.add_argument("--box", type=float)
     args = p.parse_args(argv)
-    m, _ = scene_material(args.scene, args.material)
+    try:
+        m, _ = scene_material(args.scene, args.material)
+    except PnetsimError as exc:
+        p.error(str(exc))
     r = default_ranges(m)
     if args.box:
         r.box = args.box

@@ -95,24 +95,38 @@ def scene_material(
 ) -> tuple[ConstitutiveModel, int]:
     """Material ``name`` of a scene file, parsed exactly as scenes are (``parse_material``), and
     its index in the scene's material order (the ``material`` column of particles.h5).
-    ``overrides`` replaces keys of the table (``None`` values remove them)."""
+    ``overrides`` replaces keys of the table (``None`` values remove them). A file that cannot
+    be read, is not TOML, lacks the material or ``domain.size``, or whose table the schema
+    refuses is a ``SceneError`` naming the file (and the key)."""
     import tomllib
     from pathlib import Path
 
     from pnetsim.constitutive import parse_material
+    from pnetsim.errors import SceneError
 
-    data = tomllib.loads(Path(scene).read_text())
+    try:
+        data = tomllib.loads(Path(scene).read_text())
+    except OSError as exc:
+        raise SceneError(str(scene), exc.strerror or str(exc)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(str(scene), f"not a TOML scene file ({exc})") from None
     materials = data.get("materials", {})
     if name not in materials:
-        raise SystemExit(f"{scene}: no [materials.{name}]; it has {', '.join(materials)}")
+        raise SceneError(str(scene), f"no [materials.{name}]; it has {', '.join(materials)}")
+    size = data.get("domain", {}).get("size")
+    if not isinstance(size, list):
+        raise SceneError(f"{scene}: domain.size", "missing: the material's dimension comes from it")
     table = dict(materials[name])
     for key, value in (overrides or {}).items():
         if value is None:
             table.pop(key, None)
         else:
             table[key] = value
-    dim = len(data["domain"]["size"])
-    return parse_material(name, table, dim, **kwargs), list(materials).index(name)
+    try:
+        model = parse_material(name, table, len(size), **kwargs)
+    except SceneError as exc:
+        raise SceneError(f"{scene}: {exc.key}", exc.problem) from None
+    return model, list(materials).index(name)
 
 
 # --------------------------------------------------------------------------- sampling

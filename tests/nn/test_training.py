@@ -103,8 +103,12 @@ def _training_script():
     ("args", "message"),
     [
         (["--scene", "runs/nonexist.toml"], "runs/nonexist.toml: No such file or directory"),
+        (["--material", "foo"], "runs/sand2d.toml: no [materials.foo]; it has sand"),
         (["--scene", "README.md"], "README.md: not a TOML scene file"),
-        (["--set", "nu=0.7"], "materials.sand.nu: Poisson's ratio must be in (-1, 0.5)"),
+        (
+            ["--set", "nu=0.7"],
+            "sand2d.toml: materials.sand.nu: Poisson's ratio must be in (-1, 0.5)",
+        ),
         (["--set", "nu=abc"], "--set nu=abc: VALUE must be a TOML value"),
         (["--epochs", "0"], "argument --epochs: must be in [1, ∞), got 0"),
         (["--holdout", "1.5"], "argument --holdout: must be in (0, 1), got 1.5"),
