@@ -22,20 +22,18 @@ import numpy as np
 import torch
 
 from pnetsim.constitutive import parse_material
+from pnetsim.errors import PnetsimError
 from pnetsim.nn import load_energy
-from pnetsim.nn.contract import METADATA_FILE, parse_metadata
 from pnetsim.nn.ranges import TrainingRanges
-from pnetsim.nn.torchscript import quiet_jit
+from pnetsim.nn.torchscript import read_model
 from pnetsim.nn.training import STRESS_FLOOR, sample
 
 TARGET_MEDIAN, TARGET_P99 = 0.01, 0.05
 
 
 def material_of(path: str, delta_gamma=None):
-    extra = {METADATA_FILE: ""}
-    with quiet_jit():
-        torch.jit.load(path, map_location="cpu", _extra_files=extra)
-    meta = parse_metadata(path, extra[METADATA_FILE])
+    """The material a model file was trained for, rebuilt from its metadata, and the metadata."""
+    _, meta = read_model(path)
     table = dict(meta["material"])
     name = table.pop("name")
     kw = {"delta_gamma": delta_gamma} if delta_gamma is not None else {}
@@ -127,9 +125,15 @@ def main(argv: list[str] | None = None) -> int:
 
         dg = load_return_mapping(args.return_mapping)
     for path in args.models:
-        check(path, args.samples, args.seed, dg)
+        try:
+            check(path, args.samples, args.seed, dg)
+        except PnetsimError as exc:
+            p.error(str(exc))
         if args.run:
-            check_run(path, args.run, dg)
+            try:
+                check_run(path, args.run, dg)
+            except (OSError, KeyError) as exc:
+                p.error(f"--run {args.run}: not a run's particles.h5 ({exc})")
     return 0
 
 

@@ -261,15 +261,10 @@ class EnergyModel:
         return float(np.count_nonzero(bad)) / n
 
 
-def load_energy(path: str | Path, material: ConstitutiveModel) -> EnergyModel:
-    """Load a model file and check its metadata against the scene's ``material``.
-
-    Raises :class:`ModelContractError` (one line, naming the key and both values) on a missing or
-    corrupt file, missing metadata, another material kind, dimension, ν or plastic parameter, or
-    a module that fails a probe evaluation. A different E rescales the energy (contract docs).
-    """
+def read_model(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:
+    """A model file's TorchScript module and parsed metadata, unchecked against any material;
+    a missing or corrupt file, or missing metadata, is a :class:`ModelContractError`."""
     path = Path(path)
-    torch.set_num_threads(1)  # one thread per MPI rank
     if not path.is_file():
         raise ModelContractError(f"{path}: energy model file does not exist")
     extra = {METADATA_FILE: ""}
@@ -279,7 +274,19 @@ def load_energy(path: str | Path, material: ConstitutiveModel) -> EnergyModel:
     except Exception as exc:  # torch raises RuntimeError, ValueError or its own types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelContractError(f"{path}: not a TorchScript model file ({first})") from None
-    meta = parse_metadata(str(path), extra[METADATA_FILE])
+    return module, parse_metadata(str(path), extra[METADATA_FILE])
+
+
+def load_energy(path: str | Path, material: ConstitutiveModel) -> EnergyModel:
+    """Load a model file and check its metadata against the scene's ``material``.
+
+    Raises :class:`ModelContractError` (one line, naming the key and both values) on a missing or
+    corrupt file, missing metadata, another material kind, dimension, ν or plastic parameter, or
+    a module that fails a probe evaluation. A different E rescales the energy (contract docs).
+    """
+    path = Path(path)
+    torch.set_num_threads(1)  # one thread per MPI rank
+    module, meta = read_model(path)
     scale = check_metadata(str(path), meta, material)
     model = EnergyModel(module.double().eval(), material.dim, path, meta, scale)
     d = material.dim

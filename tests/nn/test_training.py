@@ -88,12 +88,12 @@ def test_principal_log_stretches_are_the_logs_of_the_singular_values(dim):
                                rtol=0, atol=1e-12)  # fmt: skip
 
 
-def _training_script():
+def _training_script(name: str = "plasticitynet"):
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[2] / "train" / "plasticitynet.py"
-    spec = importlib.util.spec_from_file_location("plasticitynet_script", path)
+    path = Path(__file__).resolve().parents[2] / "train" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_script", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -137,3 +137,27 @@ def test_the_training_script_refuses_bad_inputs_before_training(tmp_path, capsys
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err, err
     assert not (tmp_path / "m.pt").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["nonexist.pt"], "nonexist.pt: energy model file does not exist"),
+        (["README.md"], "README.md: not a TorchScript model file"),
+        (["models/sand2d.pt", "--samples", "100", "--run", "README.md"], "--run README.md: not"),
+    ],
+)
+def test_the_accuracy_report_names_a_bad_model_or_run_file(capsys, args, message):
+    import os
+    from pathlib import Path
+
+    script = _training_script("accuracy")
+    cwd = os.getcwd()
+    os.chdir(Path(__file__).resolve().parents[2])
+    try:
+        with pytest.raises(SystemExit) as info:
+            script.main(args)
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and message in err and "Traceback" not in err, err
