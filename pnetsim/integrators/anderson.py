@@ -53,7 +53,8 @@ class Anderson:
         local = np.empty((m, m + 1))
         np.matmul(WdF, dF.T, out=local[:, :m])
         np.matmul(WdF, f, out=local[:, m])
-        normal = self.comm.allreduce(local, op=MPI.SUM)  # [gram | rhs]: one reduction
+        normal = np.empty_like(local)
+        self.comm.Allreduce(local, normal, op=MPI.SUM)  # [gram | rhs]: one reduction, buffered
         gram = normal[:, :m]
         gram += 1e-12 * max(np.trace(gram), 1e-300) * np.eye(m)
         gamma = np.linalg.solve(gram, normal[:, m])
