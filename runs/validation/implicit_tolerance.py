@@ -63,7 +63,11 @@ def main() -> None:
     ap.add_argument("--end", type=float, default=0.3, help="simulated seconds")
     ap.add_argument("--dt", type=float, default=1e-3, help="implicit time step")
     ap.add_argument("--tolerances", default="1e-2,3e-3,1e-3")
-    ap.add_argument("--criteria", default="velocity", help='comma-separated "velocity", "volume"')
+    ap.add_argument(
+        "--criteria",
+        default="volume",
+        help='comma-separated "volume" (the integrator\'s default), "velocity"',
+    )
     ap.add_argument(
         "--energy",
         default="elastic",
