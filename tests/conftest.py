@@ -93,6 +93,18 @@ def gather_by_id(particles, comm: MPI.Comm = MPI.COMM_WORLD) -> dict:
     return {k: v[order] for k, v in out.items()}
 
 
+def load_script(path: str):
+    """The repository script at ``path`` (e.g. ``"bench/step_parts.py"``) as a module, for
+    tests that call its functions or ``main``."""
+    import importlib.util
+
+    file = Path(__file__).resolve().parents[1] / path
+    spec = importlib.util.spec_from_file_location(file.stem + "_script", file)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def scene_dict(dim: int = 2, **sections) -> dict:
     """A small valid scene (elastic block in a 32-cell box); ``sections`` replace whole tables."""
     lower = [0.3] * dim

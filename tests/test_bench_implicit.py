@@ -1,6 +1,7 @@
 """The implicit benchmark's scene cases: each builds, and a changed Δx keeps bodies on the floor."""
 
 import pytest
+from conftest import load_script
 
 from pnetsim.bench_implicit import (
     RECORD_PREFIX,
@@ -138,12 +139,7 @@ def test_a_random_network_has_the_architecture_the_scene_ships(case):
 
 
 def _bench_script(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"bench/{name}.py")
 
 
 def test_the_step_timeline_counts_every_step_and_fits_both_costs(capsys):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 
 from pnetsim.constitutive import DruckerPrager, StVKHencky
 from pnetsim.nn import load_energy
@@ -88,15 +89,16 @@ def test_principal_log_stretches_are_the_logs_of_the_singular_values(dim):
                                rtol=0, atol=1e-12)  # fmt: skip
 
 
-def _training_script(name: str = "plasticitynet"):
-    import importlib.util
+def _exit_of(name: str, argv: list[str], capsys, monkeypatch) -> tuple[int, str]:
+    """Run ``train/NAME.py``'s ``main(argv)`` from the repository root, expecting it to exit:
+    (its exit code, its stderr)."""
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[2] / "train" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"{name}_script", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    module = load_script(f"train/{name}.py")
+    monkeypatch.chdir(Path(__file__).resolve().parents[2])
+    with pytest.raises(SystemExit) as info:
+        module.main(argv)
+    return info.value.code, capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -117,24 +119,15 @@ def _training_script(name: str = "plasticitynet"):
         (["--range-from", "README.md"], "--range-from README.md: not a run's particles.h5"),
     ],
 )
-def test_the_training_script_refuses_bad_inputs_before_training(tmp_path, capsys, args, message):
+def test_the_training_script_refuses_bad_inputs_before_training(
+    tmp_path, capsys, monkeypatch, args, message
+):
     """Each bad input stops the script with argparse's exit code 2 and one line naming it, and
     no model file is written (so nothing is trained for nothing)."""
-    import os
-    from pathlib import Path
-
-    script = _training_script()
     base = {"--scene": "runs/sand2d.toml", "--material": "sand", "--out": str(tmp_path / "m.pt")}
     argv = [x for key, value in base.items() if key not in args for x in (key, value)] + args
-    cwd = os.getcwd()
-    os.chdir(Path(__file__).resolve().parents[2])
-    try:
-        with pytest.raises(SystemExit) as info:
-            script.main(argv)
-    finally:
-        os.chdir(cwd)
-    assert info.value.code == 2
-    err = capsys.readouterr().err
+    code, err = _exit_of("plasticitynet", argv, capsys, monkeypatch)
+    assert code == 2
     assert message in err and "Traceback" not in err, err
     assert not (tmp_path / "m.pt").exists()
 
@@ -147,17 +140,6 @@ def test_the_training_script_refuses_bad_inputs_before_training(tmp_path, capsys
         (["models/sand2d.pt", "--samples", "100", "--run", "README.md"], "--run README.md: not"),
     ],
 )
-def test_the_accuracy_report_names_a_bad_model_or_run_file(capsys, args, message):
-    import os
-    from pathlib import Path
-
-    script = _training_script("accuracy")
-    cwd = os.getcwd()
-    os.chdir(Path(__file__).resolve().parents[2])
-    try:
-        with pytest.raises(SystemExit) as info:
-            script.main(args)
-    finally:
-        os.chdir(cwd)
-    err = capsys.readouterr().err
-    assert info.value.code == 2 and message in err and "Traceback" not in err, err
+def test_the_accuracy_report_names_a_bad_model_or_run_file(capsys, monkeypatch, args, message):
+    code, err = _exit_of("accuracy", args, capsys, monkeypatch)
+    assert code == 2 and message in err and "Traceback" not in err, err

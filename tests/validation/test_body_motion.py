@@ -1,26 +1,16 @@
 """runs/validation/body_motion.py: a falling block's mean velocity and lowest point per frame."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-from conftest import scene_dict
+from conftest import load_script, scene_dict
 from mpi4py import MPI
 
 from pnetsim.config import scene_from_dict
 from pnetsim.simulation import Simulation
 
-ROOT = Path(__file__).resolve().parents[2]
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location(
-        "body_motion", ROOT / "runs/validation/body_motion.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("runs/validation/body_motion.py")
 
 
 def test_a_falling_block_speeds_up_and_drops(tmp_path):
