@@ -10,12 +10,18 @@ their ratio. The closed form builds no autograd graph and runs the frame's algeb
 (features, the chain rule through them) compiled, the MLP in torch; ``EnergyModel.gradient``
 takes it for every PlasticityNet file since it measured faster at every size here
 (docs/models.md, "Cost").
+
+Then, per file and size, the MLP's pass alone (``mlp_input_gradient`` on random inputs): one
+pass over all rows against passes over chunks of ``chunk_rows`` rows (the closed form's
+default), each the best of ``--repeat`` alternated calls.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +34,7 @@ from accuracy import material_of  # noqa: E402
 
 from pnetsim.bench_implicit import median_seconds  # noqa: E402
 from pnetsim.nn import load_energy  # noqa: E402
+from pnetsim.nn.derivatives import chunk_rows, mlp_input_gradient  # noqa: E402
 
 DEFAULT_MODELS = ("models/snow2d.pt", "models/sand2d.pt", "models/snow3d.pt", "models/sand3d.pt")
 
@@ -36,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("models", nargs="*", default=[str(ROOT / m) for m in DEFAULT_MODELS])
     ap.add_argument("--sizes", default="50,200,500,1000,2000,5000,13000")
+    ap.add_argument("--mlp-sizes", default="3000,6000,9000,13000,40000")
+    ap.add_argument("--repeat", type=int, default=25)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     print("EnergyModel.gradient, median wall time in us (method='auto' takes the closed form)")
@@ -56,7 +65,34 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"{Path(path).name:<22} {n:>6} {auto:>10.0f} {closed:>10.0f} "
                   f"{closed / auto:>6.2f}")  # fmt: skip
+    print("\nthe MLP's input gradient alone, best of alternated calls in us: one pass, in chunks")
+    print(f"{'model':<22} {'N':>6} {'rows':>5} {'one pass':>10} {'chunks':>10} {'ratio':>6}")
+    for path in args.models:
+        net = load_energy(path, material_of(path)[0]).closed_form
+        rows = chunk_rows(net.linears)
+        k = net.linears[0][0].shape[1]
+        for n in (int(s) for s in args.mlp_sizes.split(",")):
+            x = torch.from_numpy(np.random.default_rng(1).standard_normal((n, k)))
+            calls = [
+                partial(mlp_input_gradient, net.linears, net.activation, x, r) for r in (0, None)
+            ]
+            one, chunks = best_alternated(calls, args.repeat)
+            print(f"{Path(path).name:<22} {n:>6} {rows:>5} {1e6 * one:>10.0f} "
+                  f"{1e6 * chunks:>10.0f} {chunks / one:>6.2f}")  # fmt: skip
     return 0
+
+
+def best_alternated(calls: list, repeat: int) -> list[float]:
+    """The best wall time of each call over ``repeat`` rounds that run them in turn (a machine
+    whose speed drifts slows them alike)."""
+    best = [float("inf")] * len(calls)
+    with torch.no_grad():
+        for _ in range(repeat):
+            for i, call in enumerate(calls):
+                t0 = time.perf_counter()
+                call()
+                best[i] = min(best[i], time.perf_counter() - t0)
+    return best
 
 
 if __name__ == "__main__":

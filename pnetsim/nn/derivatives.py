@@ -53,10 +53,46 @@ def _act(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
     return a, s1, s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
 
 
+def chunk_rows(linears: list[tuple[torch.Tensor, torch.Tensor]]) -> int:
+    """Rows per MLP pass of a large batch: 2¹⁵ over the widest layer, within [1024, 2048], so
+    that a layer's temporaries (rows × width doubles, about ten per pass) stay in one core's L2
+    cache. Eager torch writes every op's result to memory; past a few thousand rows one pass
+    costs more per row (``bench/network_gradient.py`` prints one pass against chunks)."""
+    width = max(W.shape[0] for W, _ in linears)
+    return min(2048, max(1024, 32768 // width))
+
+
+def _in_chunks(pass_, linears, activation, x, rows):
+    """``pass_(linears, activation, x)``, over row chunks of ``rows`` (None: ``chunk_rows``)
+    where the batch has more than four chunks' rows, else (and for ``rows = 0``) in one pass:
+    a chunk's pass costs some 15 op dispatches, which smaller batches do not win back. The
+    outputs (each (n, …)) are written into whole ones; row-wise, so the values are the same."""
+    n = x.shape[0]
+    rows = chunk_rows(linears) if rows is None else rows
+    if rows <= 0 or n <= 4 * rows:
+        return pass_(linears, activation, x)
+    first = pass_(linears, activation, x[:rows])
+    outs = tuple(torch.empty((n, *t.shape[1:]), dtype=t.dtype) for t in first)
+    for o, t in zip(outs, first, strict=True):
+        o[:rows] = t
+    for s in range(rows, n, rows):
+        for o, t in zip(outs, pass_(linears, activation, x[s : s + rows]), strict=True):
+            o[s : s + rows] = t
+    return outs
+
+
 def mlp_input_gradient(
-    linears: list[tuple[torch.Tensor, torch.Tensor]], activation: str, x: torch.Tensor
+    linears: list[tuple[torch.Tensor, torch.Tensor]],
+    activation: str,
+    x: torch.Tensor,
+    rows: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(y (n,), ∂y/∂x (n, k)) of y = MLP(x) with hidden ``linears[:-1]``."""
+    """(y (n,), ∂y/∂x (n, k)) of y = MLP(x) with hidden ``linears[:-1]``, in chunks of
+    ``rows`` (``_in_chunks``)."""
+    return _in_chunks(_mlp_input_gradient, linears, activation, x, rows)
+
+
+def _mlp_input_gradient(linears, activation, x):
     a = x
     slopes = []
     for W, b in linears[:-1]:
@@ -71,9 +107,17 @@ def mlp_input_gradient(
 
 
 def mlp_input_hessian(
-    linears: list[tuple[torch.Tensor, torch.Tensor]], activation: str, x: torch.Tensor
+    linears: list[tuple[torch.Tensor, torch.Tensor]],
+    activation: str,
+    x: torch.Tensor,
+    rows: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(∂y/∂x (n, k), ∂²y/∂x² (n, k, k)) of y = MLP(x) with hidden ``linears[:-1]``."""
+    """(∂y/∂x (n, k), ∂²y/∂x² (n, k, k)) of y = MLP(x) with hidden ``linears[:-1]``, in chunks
+    of ``rows`` (``_in_chunks``)."""
+    return _in_chunks(_mlp_input_hessian, linears, activation, x, rows)
+
+
+def _mlp_input_hessian(linears, activation, x):
     n, k = x.shape
     a = x
     J = None

@@ -9,6 +9,12 @@ import torch
 from pnetsim.constitutive import CamClay, DruckerPrager, NeoHookean, VonMises
 from pnetsim.nn import ModelContractError, load_energy, random_energy, save_energy
 from pnetsim.nn.contract import METADATA_FILE
+from pnetsim.nn.derivatives import (
+    chunk_rows,
+    mlp_input_gradient,
+    mlp_input_hessian,
+    network_parts,
+)
 from pnetsim.nn.ranges import TrainingRanges
 from pnetsim.nn.torchscript import make_metadata
 from pnetsim.nn.training import random_rotations
@@ -258,6 +264,22 @@ def test_closed_form_gradient_equals_backward(tmp_path, dim, activation, materia
     assert not np.allclose(P, 0.0)
     # "auto" (the default) takes the closed form for a PlasticityNet file
     np.testing.assert_array_equal(model.gradient(F, F0, h)[1], P)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_mlp_passes_in_chunks_give_the_one_pass_values(tmp_path, dim):
+    """The closed forms run the MLP over row chunks (``chunk_rows``): the same values as one
+    pass, bit for bit, with a ragged last chunk and with the default chunk size."""
+    m = snow(dim)
+    parts = network_parts(load_energy(random_energy(m, tmp_path / "m.pt", seed=4), m).module)
+    lin, act = parts.linears, parts.activation
+    k = lin[0][0].shape[1]
+    x = torch.from_numpy(np.random.default_rng(7).standard_normal((4 * chunk_rows(lin) + 5, k)))
+    for fn in (mlp_input_gradient, mlp_input_hessian):
+        whole = fn(lin, act, x, rows=0)
+        for rows in (7, None):
+            for a, b in zip(fn(lin, act, x, rows=rows), whole, strict=True):
+                assert torch.equal(a, b), (fn.__name__, rows)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
