@@ -13,6 +13,7 @@ initialised before anything else; when any are given, PETSc reports those nobody
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -164,8 +165,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sim = Simulation(scene, out, comm, restart=restart, progress=progress, force=args.force)
     try:
         sim.run(max_steps=args.steps)
-    finally:
-        sim.close()
+    except BaseException:
+        # PETSc objects a failed solve left half set up may refuse to be destroyed; that
+        # must not replace the run's own message (its frames are on disk already)
+        with contextlib.suppress(Exception):
+            sim.close()
+        raise
+    sim.close()
     if comm.rank == 0 and not args.quiet:
         print(f"wrote {out / PARTICLES_FILE} and {out / XDMF_FILE} (open it in ParaView)")
     return 0

@@ -56,6 +56,8 @@ def test_existing_run_is_not_overwritten_without_force(tmp_path):
         (["--end-time", "-1"], "--end-time: must be > 0"),
         (["--integrator", "implicit", "-ksp_type", "cgg"], "Unable to find requested KSP type"),
         (["--integrator", "implicit", "-pnetsim_matrix_free", "maybe"], "got 'maybe'"),
+        (["--integrator", "implicit", "-snes_fd"], "-snes_fd: pnetsim sets its own Newton"),
+        (["--integrator", "implicit", "-snes_mf", "-pc_type", "sor"], "-pc_type sor needs"),
     ],
 )
 def test_bad_runs_fail_with_one_line_and_write_nothing(tmp_path, args, message):
@@ -63,6 +65,30 @@ def test_bad_runs_fail_with_one_line_and_write_nothing(tmp_path, args, message):
     assert res.returncode == 2
     assert res.stderr.strip().count("\n") == 0 and message in res.stderr, res.stderr
     assert list(tmp_path.iterdir()) == []  # no output directory, no partial file
+
+
+def test_a_failed_run_keeps_its_message_when_its_solver_refuses_to_be_destroyed(
+    tmp_path, monkeypatch, capsys
+):
+    """A PETSc object a failed solve left half set up may raise when destroyed (PCJacobi on
+    PETSc's finite-difference operator did): the user still reads the run's own error."""
+    from petsc4py import PETSc
+
+    from pnetsim import cli
+    from pnetsim.errors import SimulationError
+    from pnetsim.simulation import Simulation
+
+    def failing_run(self, max_steps=None):
+        raise SimulationError("step 1: the solve failed")
+
+    def failing_close(self):
+        raise PETSc.Error(73)
+
+    monkeypatch.setattr(Simulation, "run", failing_run)
+    monkeypatch.setattr(Simulation, "close", failing_close)
+    out = tmp_path / "r"
+    assert cli.main(["run", str(ROOT / "runs/elastic2d.toml"), "--out", str(out), "--quiet"]) == 2
+    assert capsys.readouterr().err == "pnetsim: error: step 1: the solve failed\n"
 
 
 def test_bad_scene_file_names_the_key(tmp_path):

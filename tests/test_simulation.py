@@ -228,6 +228,31 @@ def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_their
 
 
 @pytest.mark.mpi
+def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
+    """-snes_mf (finite-difference products of ∇E, no preconditioner) minimizes the same
+    energy: its run ends where the default solver's does, to the velocity tolerance over the
+    run, on every rank."""
+    comm = MPI.COMM_WORLD
+    implicit = _falling_block(0.02)
+    implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
+    exact = run(implicit, shared_dir / "exact", comm)
+    with petsc_options(snes_mf=""):
+        mf = Simulation(scene_from_dict(implicit), shared_dir / "mf", comm, progress="none")
+        assert_all_ranks(mf.integrator.snes.getKSP().getPC().getType() == "none", "no PC")
+        mf.run()
+        mf.close()
+    assert_all_ranks(mf.integrator.stats["robust_solves"] == 0, "no robust retry")
+    a = read_frame(shared_dir / "exact" / "particles.h5")
+    b = read_frame(shared_dir / "mf" / "particles.h5")
+    assert_all_ranks(a["step"] == b["step"] == 10, f"final steps {a['step']} {b['step']}")
+    # each step's velocities within tolerance · U of the minimizer, U ≤ 2 m/s over this fall
+    bound = exact.integrator.settings.tolerance * 2.0 * 0.02
+    err = np.abs(a["x"] - b["x"]).max()
+    assert_all_ranks(err <= bound, f"positions differ by {err:.3g} m (bound {bound:.3g})")
+    assert exact.integrator.stats["newton"] > 0
+
+
+@pytest.mark.mpi
 @pytest.mark.parametrize(
     ("options", "message"),
     [

@@ -114,6 +114,14 @@ TRUST_REGION_TYPES = ("newtontr", "newtontrdc")
 #: (PETSc 3.26 stops with "Incompatible vector local lengths" at the next solve; measured
 #: before the size changed, sand2d: CG iterations 7.23 → 6.58–6.73 per Newton step). Refused.
 GUESS_OPTION = "ksp_guess_type"
+#: PETSc's finite-difference Jacobians (``-snes_fd``, ``-snes_fd_color``): pnetsim hands SNES
+#: its own Newton matrix callback after ``setFromOptions``, which would replace theirs unseen,
+#: and a finite-difference Jacobian of ∇E costs a gradient evaluation per unknown (or colour).
+#: Refused; ``-snes_test_jacobian`` checks pnetsim's Hessian against differences instead.
+FD_JACOBIAN_OPTIONS = ("snes_fd", "snes_fd_color")
+#: Preconditioners that need no matrix at all: under ``-snes_mf`` PETSc's finite-difference
+#: operator replaces both of pnetsim's matrices, and it has neither entries nor a diagonal.
+MATRIX_LESS_PCS = ("none", "shell")
 #: Options prefix of the linear solver a failed linear solve is retried with.
 ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
@@ -287,6 +295,7 @@ class ImplicitIntegrator(ParticleGridStages):
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
+        self._check_finite_differences(ksp, opts)
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
@@ -325,6 +334,37 @@ class ImplicitIntegrator(ParticleGridStages):
                 e.hessian_kind = hessian
         self._monitor = option_bool(MONITOR_OPTION, False)
         return snes
+
+    @staticmethod
+    def _check_finite_differences(ksp: PETSc.KSP, opts: PETSc.Options) -> None:
+        """PETSc's finite-difference Jacobian options, before any output: ``-snes_fd`` and
+        ``-snes_fd_color`` refused (``FD_JACOBIAN_OPTIONS``); ``-snes_mf`` (finite-difference
+        products of ∇E, no matrix: PETSc's "no preconditioning") gets ``-pc_type none``
+        unless the command line names a preconditioner, and one that needs a matrix is
+        refused (PETSc fails at the first solve, and PCJacobi again when it is destroyed)."""
+        for name in FD_JACOBIAN_OPTIONS:
+            if opts.getBool(name, False):
+                raise SceneError(
+                    f"-{name}",
+                    "pnetsim sets its own Newton matrix (the exact Hessian, SPD-projected), "
+                    "which would replace PETSc's finite-difference one without a word, and a "
+                    "finite-difference Jacobian of the energy's gradient costs one gradient "
+                    "evaluation per unknown: check pnetsim's matrix with -snes_test_jacobian, "
+                    "or take finite-difference products with -snes_mf_operator",
+                )
+        if not opts.getBool("snes_mf", False):
+            return
+        pc = ksp.getPC()
+        if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}pc_type"):
+            pc.setType(PETSc.PC.Type.NONE)
+        elif pc.getType() not in MATRIX_LESS_PCS:
+            raise SceneError(
+                "-snes_mf",
+                f"PETSc's finite-difference operator is then the only matrix, and -pc_type "
+                f"{pc.getType()} needs the entries or the diagonal of one: leave -pc_type out "
+                f"(none), or use -snes_mf_operator (finite-difference products, preconditioned "
+                f"from pnetsim's Newton matrix)",
+            )
 
     def _attach_system(self) -> None:
         """Hand the (re)built active system's matrix and vectors to SNES."""

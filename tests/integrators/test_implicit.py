@@ -390,6 +390,30 @@ def test_a_trust_region_snes_is_refused_before_any_output(snes_type, tmp_path):
         assert not out.exists()
 
 
+@pytest.mark.parametrize("option", ["snes_fd", "snes_fd_color"])
+def test_a_finite_difference_jacobian_is_refused_naming_the_check_to_use(option):
+    """pnetsim hands SNES its own Newton matrix after the options are read, which would
+    replace PETSc's finite-difference Jacobian without a word."""
+    with petsc_options(**{option: ""}):
+        with pytest.raises(SceneError, match=rf"-{option}:.*-snes_test_jacobian"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+
+
+def test_snes_mf_runs_unpreconditioned_and_refuses_a_preconditioner_that_needs_a_matrix():
+    """-snes_mf: PETSc's finite-difference operator replaces both matrices, so the Jacobi
+    default gives way to no preconditioner (PETSc's meaning of the option), and a
+    preconditioner named on the command line that needs entries or a diagonal is refused."""
+    with petsc_options(snes_mf=""):
+        scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        assert imp.snes.getKSP().getPC().getType() == "none"
+        imp.step(scene.integrator.dt)
+        assert imp.stats["newton"] > 0 and imp.stats["robust_solves"] == 0
+        imp.destroy()
+    with petsc_options(snes_mf="", pc_type="jacobi"):
+        with pytest.raises(SceneError, match=r"-snes_mf:.*-pc_type jacobi needs"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+
+
 @pytest.mark.parametrize("option", ["ksp_guess_type", "robust_ksp_guess_type"])
 def test_a_ksp_initial_guess_is_refused_before_any_output(option, tmp_path):
     """PETSc's KSPGuess keeps vectors of the first system's size, which the active DOFs change
