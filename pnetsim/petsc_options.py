@@ -21,7 +21,12 @@ _FRAME = re.compile(r"^\w+\(\) at \S+:\d+$")  # "SNESSetType() at .../snes.c:512
 
 def petsc_reason(exc: PETSc.Error) -> str:
     """PETSc's own last message line in ``exc`` (its rank prefix and traceback frames dropped)
-    and the error code: "Unable to find requested KSP type cgg (PETSc error 86)"."""
+    and the error code: "Unable to find requested KSP type cgg (PETSc error 86)". Where a
+    Python callback raised (petsc4py's error 101, which carries no message line), that
+    exception instead: "ValueError in a pnetsim callback: … (PETSc error 101)"."""
+    cause = exc.__cause__
+    if cause is not None and not isinstance(cause, PETSc.Error):
+        return f"{type(cause).__name__} in a pnetsim callback: {cause} (PETSc error {exc.ierr})"
     lines = [_RANK.sub("", line).strip() for line in str(exc).splitlines()[1:]]
     text = [line for line in lines if line and not _FRAME.match(line)]
     return f"{text[-1]} (PETSc error {exc.ierr})" if text else f"PETSc error {exc.ierr}"

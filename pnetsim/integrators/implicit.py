@@ -119,6 +119,12 @@ GUESS_OPTION = "ksp_guess_type"
 #: and a finite-difference Jacobian of ∇E costs a gradient evaluation per unknown (or colour).
 #: Refused; ``-snes_test_jacobian`` checks pnetsim's Hessian against differences instead.
 FD_JACOBIAN_OPTIONS = ("snes_fd", "snes_fd_color")
+#: ``-snes_lag_jacobian -2``: PETSc builds the Newton matrix once, at the run's first Newton
+#: iteration, and never again; pnetsim's belongs to one step's particles and active nodes, and
+#: the first renumbering of the active nodes leaves it unassembled (assembled: PETSc stops) or
+#: of the old size (matrix-free: the product fails). Refused; ``-pnetsim_jacobian_per_step``
+#: and ``-snes_lag_jacobian N -snes_lag_jacobian_persists`` lag it safely.
+LAG_ONCE = -2
 #: Preconditioners that need no matrix at all: under ``-snes_mf`` PETSc's finite-difference
 #: operator replaces both of pnetsim's matrices, and it has neither entries nor a diagonal.
 MATRIX_LESS_PCS = ("none", "shell")
@@ -295,7 +301,7 @@ class ImplicitIntegrator(ParticleGridStages):
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
-        self._check_finite_differences(ksp, opts)
+        self._check_newton_matrix_options(ksp, opts)
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
@@ -336,12 +342,21 @@ class ImplicitIntegrator(ParticleGridStages):
         return snes
 
     @staticmethod
-    def _check_finite_differences(ksp: PETSc.KSP, opts: PETSc.Options) -> None:
-        """PETSc's finite-difference Jacobian options, before any output: ``-snes_fd`` and
+    def _check_newton_matrix_options(ksp: PETSc.KSP, opts: PETSc.Options) -> None:
+        """PETSc's options that replace or freeze the Newton matrix, before any output:
+        ``-snes_lag_jacobian -2`` refused (``LAG_ONCE``); ``-snes_fd`` and
         ``-snes_fd_color`` refused (``FD_JACOBIAN_OPTIONS``); ``-snes_mf`` (finite-difference
         products of ∇E, no matrix: PETSc's "no preconditioning") gets ``-pc_type none``
         unless the command line names a preconditioner, and one that needs a matrix is
         refused (PETSc fails at the first solve, and PCJacobi again when it is destroyed)."""
+        if opts.hasName("snes_lag_jacobian") and opts.getInt("snes_lag_jacobian") == LAG_ONCE:
+            raise SceneError(
+                "-snes_lag_jacobian",
+                f"{LAG_ONCE} keeps the run's first Newton matrix for every later step, and "
+                f"pnetsim's belongs to one step's particles and active nodes (it no longer "
+                f"fits once they change): use -{LAG_OPTION} (one matrix per time step) or "
+                f"-snes_lag_jacobian N -snes_lag_jacobian_persists",
+            )
         for name in FD_JACOBIAN_OPTIONS:
             if opts.getBool(name, False):
                 raise SceneError(

@@ -399,6 +399,14 @@ def test_a_finite_difference_jacobian_is_refused_naming_the_check_to_use(option)
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
+def test_a_newton_matrix_frozen_for_the_whole_run_is_refused():
+    """-snes_lag_jacobian -2 (build once, never again) outlives the first renumbering of the
+    active nodes: PETSc stopped on the unassembled new matrix, the operator on its old size."""
+    with petsc_options(snes_lag_jacobian="-2"):
+        with pytest.raises(SceneError, match=r"-snes_lag_jacobian: -2 keeps.*persists"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+
+
 def test_snes_mf_runs_unpreconditioned_and_refuses_a_preconditioner_that_needs_a_matrix():
     """-snes_mf: PETSc's finite-difference operator replaces both matrices, so the Jacobi
     default gives way to no preconditioner (PETSc's meaning of the option), and a
@@ -443,6 +451,25 @@ def test_a_petsc_error_in_the_solve_stops_naming_the_step():
         info.value
     )
     assert imp.step_index == 1
+    imp.destroy()
+
+
+def test_an_exception_in_a_callback_is_named_in_the_step_error():
+    """A Python exception inside a SNES callback reaches pnetsim as PETSc's error 101, which
+    has no message line of its own: the step's error names the exception instead."""
+    scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    assert imp.matrix_free
+
+    def broken(mat, X, Y):  # the operator's product: called by KSP only
+        raise ValueError("shapes (3,) and (4,) differ")
+
+    imp._operator.mult = broken
+    with pytest.raises(SimulationError) as info:
+        imp.step(scene.integrator.dt)
+    assert (
+        "step 1: PETSc failed inside the implicit solve at dt = 0.005 s: ValueError in a "
+        "pnetsim callback: shapes (3,) and (4,) differ (PETSc error 101);" in str(info.value)
+    ), info.value
     imp.destroy()
 
 
