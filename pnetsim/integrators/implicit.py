@@ -301,7 +301,7 @@ class ImplicitIntegrator(ParticleGridStages):
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
-        self._check_newton_matrix_options(ksp, opts)
+        self._check_newton_matrix_options(snes, opts)
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
@@ -342,13 +342,21 @@ class ImplicitIntegrator(ParticleGridStages):
         return snes
 
     @staticmethod
-    def _check_newton_matrix_options(ksp: PETSc.KSP, opts: PETSc.Options) -> None:
-        """PETSc's options that replace or freeze the Newton matrix, before any output:
-        ``-snes_lag_jacobian -2`` refused (``LAG_ONCE``); ``-snes_fd`` and
+    def _check_newton_matrix_options(snes: PETSc.SNES, opts: PETSc.Options) -> None:
+        """PETSc's options that replace, copy or freeze the Newton matrix, before any output:
+        a nonlinear preconditioner (``-npc_snes_type``) and ``-snes_lag_jacobian -2`` refused
+        (``LAG_ONCE``); ``-snes_fd`` and
         ``-snes_fd_color`` refused (``FD_JACOBIAN_OPTIONS``); ``-snes_mf`` (finite-difference
         products of ∇E, no matrix: PETSc's "no preconditioning") gets ``-pc_type none``
         unless the command line names a preconditioner, and one that needs a matrix is
         refused (PETSc fails at the first solve, and PCJacobi again when it is destroyed)."""
+        if snes.hasNPC():
+            raise SceneError(
+                "-npc_snes_type",
+                "a nonlinear preconditioner is a SNES of its own, made by PETSc around copies "
+                "of pnetsim's matrices, which go stale when the active nodes change (PETSc "
+                "then hands pnetsim a matrix it did not make): solve with newtonls or qn",
+            )
         if opts.hasName("snes_lag_jacobian") and opts.getInt("snes_lag_jacobian") == LAG_ONCE:
             raise SceneError(
                 "-snes_lag_jacobian",
@@ -369,6 +377,7 @@ class ImplicitIntegrator(ParticleGridStages):
                 )
         if not opts.getBool("snes_mf", False):
             return
+        ksp = snes.getKSP()
         pc = ksp.getPC()
         if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}pc_type"):
             pc.setType(PETSc.PC.Type.NONE)

@@ -22,6 +22,7 @@ from pnetsim import log
 from pnetsim.assembly.deformation import gather_deformation, scatter_stress
 from pnetsim.assembly.operator import HessianOperator
 from pnetsim.assembly.system import ActiveSystem
+from pnetsim.errors import OptionsError
 from pnetsim.grid import Grid
 from pnetsim.particles import ParticleSet
 
@@ -177,6 +178,7 @@ class IncrementalPotential:
         or ``P``) and accumulated into an AIJ ``P`` (the system's matrix)."""
         if self.lag_per_step and self._assembled_into == P.handle:
             return
+        self._check_own(P)
         self._assembled_into = P.handle
         with log.stage(log.ASSEMBLY):
             H, Fn = self._newton_blocks(X)
@@ -190,6 +192,19 @@ class IncrementalPotential:
             if J != P and J.getType() != PETSc.Mat.Type.PYTHON:
                 J.assemble()  # -snes_mf_operator
             self.evaluations["hessian"] += 1
+
+    def _check_own(self, P: PETSc.Mat) -> None:
+        """``P`` must be a matrix pnetsim made (the operator's, or the system's AIJ): a SNES that
+        PETSc made around pnetsim's (a nonlinear preconditioner's, FAS's levels) hands its own,
+        which pnetsim cannot fill. Raised inside the callback, it becomes the step's error."""
+        ours = [m.handle for m in (self.operator and self.operator.mat, self.system.mat) if m]
+        if P.handle not in ours:
+            raise OptionsError(
+                f"the Newton matrix callback was handed a {P.getType()} matrix pnetsim did not "
+                f"create (a nonlinear preconditioner or multilevel SNES, such as -npc_snes_type "
+                f"or -snes_type fas, makes its own): pnetsim fills only the matrices it hands "
+                f"SNES; solve with newtonls or qn"
+            )
 
     # ------------------------------------------------------------------------ kinematics
     # What the scatter and the assembly see of F(v) = (I + A) Fⁿ, A = Δt Σ_i v_i ⊗ ∇w_i: the

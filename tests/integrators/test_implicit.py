@@ -399,6 +399,24 @@ def test_a_finite_difference_jacobian_is_refused_naming_the_check_to_use(option)
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
+def test_a_nonlinear_preconditioner_is_refused():
+    """PETSc makes it around copies of pnetsim's matrices, stale after the first renumbering
+    of the active nodes (ngmres + newtonls failed at step 2)."""
+    with petsc_options(snes_type="ngmres", npc_snes_type="newtonls"):
+        with pytest.raises(SceneError, match=r"-npc_snes_type: a nonlinear preconditioner"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+
+
+def test_a_matrix_pnetsim_did_not_make_stops_the_step_naming_it():
+    """A SNES PETSc builds around pnetsim's (FAS's levels) hands the Newton matrix callback a
+    matrix of its own: the step stops naming that, not an AttributeError deep in assembly."""
+    with petsc_options(snes_type="fas"):
+        scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        with pytest.raises(SimulationError, match=r"step 1: .*matrix pnetsim did not create"):
+            imp.step(scene.integrator.dt)
+        imp.destroy()
+
+
 def test_a_newton_matrix_frozen_for_the_whole_run_is_refused():
     """-snes_lag_jacobian -2 (build once, never again) outlives the first renumbering of the
     active nodes: PETSc stopped on the unassembled new matrix, the operator on its old size."""
