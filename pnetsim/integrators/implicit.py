@@ -343,13 +343,13 @@ class ImplicitIntegrator(ParticleGridStages):
 
     @staticmethod
     def _check_newton_matrix_options(snes: PETSc.SNES, opts: PETSc.Options) -> None:
-        """PETSc's options that replace, copy or freeze the Newton matrix, before any output:
-        a nonlinear preconditioner (``-npc_snes_type``) and ``-snes_lag_jacobian -2`` refused
-        (``LAG_ONCE``); ``-snes_fd`` and
-        ``-snes_fd_color`` refused (``FD_JACOBIAN_OPTIONS``); ``-snes_mf`` (finite-difference
-        products of ∇E, no matrix: PETSc's "no preconditioning") gets ``-pc_type none``
-        unless the command line names a preconditioner, and one that needs a matrix is
-        refused (PETSc fails at the first solve, and PCJacobi again when it is destroyed)."""
+        """PETSc's options that copy, freeze or replace the Newton matrix, before any output.
+        Refused: a nonlinear preconditioner (``-npc_snes_type``), ``-snes_lag_jacobian -2``
+        (``LAG_ONCE``), ``-snes_fd`` and ``-snes_fd_color`` (``FD_JACOBIAN_OPTIONS``).
+        ``-snes_mf`` (finite-difference products of ∇E, no matrix: PETSc's "no
+        preconditioning") gets ``-pc_type none`` unless the command line names a
+        preconditioner, and one that needs a matrix is refused (PETSc fails at the first
+        solve, and PCJacobi again when it is destroyed)."""
         if snes.hasNPC():
             raise SceneError(
                 "-npc_snes_type",
