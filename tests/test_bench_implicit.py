@@ -153,12 +153,18 @@ def test_the_step_timeline_counts_every_step_and_fits_both_costs(capsys):
 
 
 def test_the_network_gradient_bench_times_both_methods(capsys):
-    """bench/network_gradient.py: a row per model and batch size with both timings."""
+    """bench/network_gradient.py: a row per model and batch size with both timings, then a
+    row per MLP batch size with the chunk size and both passes' timings."""
     model = str(ROOT / "models" / "snow2d.pt")
-    assert _bench_script("network_gradient").main([model, "--sizes", "10,20"]) == 0
-    rows = [line.split() for line in capsys.readouterr().out.splitlines() if "snow2d.pt" in line]
+    argv = [model, "--sizes", "10,20", "--mlp-sizes", "300,9000", "--repeat", "2"]
+    assert _bench_script("network_gradient").main(argv) == 0
+    gradient, mlp = capsys.readouterr().out.split("\n\n")
+    rows = [line.split() for line in gradient.splitlines() if "snow2d.pt" in line]
     assert [int(r[1]) for r in rows] == [10, 20]
     assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
+    rows = [line.split() for line in mlp.splitlines() if "snow2d.pt" in line]
+    assert [int(r[1]) for r in rows] == [300, 9000] and all(r[2] == "2048" for r in rows)
+    assert all(float(r[3]) > 0 and float(r[4]) > 0 for r in rows)
 
 
 def test_the_fixed_point_tail_counts_iterations_of_the_monitor(capsys):
