@@ -63,6 +63,8 @@ import typing
 from pathlib import Path
 from typing import Literal, NamedTuple
 
+from pnetsim.errors import PnetsimError
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -359,6 +361,12 @@ def _worker(
 
 #: Marks the worker's one result line among whatever else PETSc options make it print.
 RECORD_PREFIX = "pnetsim-bench-record: "
+#: How a worker states the error it stops on (stderr, rank 0), as the CLI does.
+ERROR_PREFIX = "pnetsim: error: "
+
+
+#: ``--energy`` values that name no file (``_worker``).
+ENERGY_KEYWORDS = ("elastic", "condensed", "random")
 
 
 def _launch(case: str, ranks: int, steps, energy, sets, petsc_args: list[str]) -> dict:
@@ -377,9 +385,20 @@ def _launch(case: str, ranks: int, steps, energy, sets, petsc_args: list[str]) -
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     record, solver_output = split_worker_output(res.stdout)
     if res.returncode != 0 or record is None:
-        raise RuntimeError(f"benchmark command failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
+        raise PnetsimError(f"bench implicit: the {case} worker failed: {_worker_reason(res)}")
     record["solver_output"] = solver_output
     return record
+
+
+def _worker_reason(res: subprocess.CompletedProcess) -> str:
+    """A failed worker's own one-line error ("pnetsim: error: …", printed by ``_worker``), else
+    its last line of output and exit status (a crash: rerun the worker command to see it)."""
+    lines = [line.strip() for line in res.stderr.splitlines() if line.strip()]
+    for line in lines:
+        if line.startswith(ERROR_PREFIX):
+            return line.removeprefix(ERROR_PREFIX)
+    last = next((line for line in reversed(lines) if not line.startswith("-")), "no output")
+    return f"exit status {res.returncode}, last line: {last}; rerun: {' '.join(res.args)}"
 
 
 def split_worker_output(stdout: str) -> tuple[dict | None, str]:
@@ -487,4 +506,11 @@ if __name__ == "__main__":
     ap.add_argument("petsc", nargs=argparse.REMAINDER)
     a = ap.parse_args()
     rest = a.petsc[1:] if a.petsc[:1] == ["--"] else a.petsc
-    _worker(a.worker, a.steps, a.energy, a.set, rest)
+    try:
+        _worker(a.worker, a.steps, a.energy, a.set, rest)
+    except PnetsimError as exc:  # a bad model file, a refused option: every rank alike
+        from mpi4py import MPI
+
+        if MPI.COMM_WORLD.rank == 0:
+            print(f"{ERROR_PREFIX}{exc}", file=sys.stderr, flush=True)
+        sys.exit(2)

@@ -179,20 +179,36 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
     if args.what == "implicit":
-        from pnetsim.bench_implicit import DEFAULT_CASES, SCENES, check_sets, run_implicit_benchmark
+        from pnetsim.bench_implicit import (
+            DEFAULT_CASES,
+            ENERGY_KEYWORDS,
+            SCENES,
+            check_sets,
+            run_implicit_benchmark,
+        )
 
         cases = tuple(args.cases.split(",")) if args.cases else DEFAULT_CASES
         unknown = sorted(set(cases) - set(SCENES))
         if unknown:
             _fail(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(SCENES)}")
-        if args.repeat < 1:
-            _fail(f"--repeat: expected a positive count, got {args.repeat}")
+        for name, value in (("--repeat", args.repeat), ("--ranks", args.ranks)):
+            if value < 1:
+                _fail(f"{name}: expected a positive count, got {value}")
+        if args.steps is not None and args.steps < 1:
+            _fail(f"--steps: expected a positive count, got {args.steps}")
+        energy = args.energy
+        if energy is not None and energy not in ENERGY_KEYWORDS:
+            if not Path(energy).is_file():
+                _fail(
+                    f"--energy: no model file {energy}; give one, or {', '.join(ENERGY_KEYWORDS)}"
+                )
+            energy = str(Path(energy).resolve())  # the workers may run elsewhere
         try:
             check_sets(args.set)
         except ValueError as exc:
             _fail(str(exc))
         run_implicit_benchmark(
-            cases, args.ranks, args.steps, args.energy, petsc_args, args.set, args.repeat
+            cases, args.ranks, args.steps, energy, petsc_args, args.set, args.repeat
         )
         return 0
     if petsc_args:

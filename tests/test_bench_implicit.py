@@ -1,5 +1,7 @@
 """The implicit benchmark's scene cases: each builds, and a changed Δx keeps bodies on the floor."""
 
+import subprocess
+
 import pytest
 from conftest import load_script
 
@@ -9,6 +11,7 @@ from pnetsim.bench_implicit import (
     SCENES,
     _load,
     _overrides,
+    _worker_reason,
     check_sets,
     elastic_case,
     random_like,
@@ -201,3 +204,16 @@ def test_set_overrides_are_typed_and_checked():
     for bad in ("mu_s=-1", "mu_s=much"):
         with pytest.raises(ValueError, match="mu_s is a factor"):
             check_sets([bad])
+
+
+def test_a_failed_worker_is_one_line_with_its_own_error_or_its_last_words():
+    """The worker's "pnetsim: error: …" line when it stopped on one (every rank alike), else
+    its exit status, last line and the command to rerun (a crash)."""
+    own = subprocess.CompletedProcess(
+        ["mpiexec", "w"], 2, "", "pnetsim: error: materials.sand.energy: no file x.pt\n"
+    )
+    assert _worker_reason(own) == "materials.sand.energy: no file x.pt"
+    crash = subprocess.CompletedProcess(
+        ["mpiexec", "w"], 1, "", "Traceback\n  File x\nKeyError: 'q'\n-----\n"
+    )
+    assert _worker_reason(crash) == "exit status 1, last line: KeyError: 'q'; rerun: mpiexec w"

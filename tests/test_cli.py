@@ -91,6 +91,26 @@ def test_a_failed_run_keeps_its_message_when_its_solver_refuses_to_be_destroyed(
     assert capsys.readouterr().err == "pnetsim: error: step 1: the solve failed\n"
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--steps", "0"], "--steps: expected a positive count, got 0"),
+        (["--ranks", "0"], "--ranks: expected a positive count, got 0"),
+        (["--energy", "no_such.pt"], "--energy: no model file no_such.pt"),
+        (
+            ["--cases", "metal2d", "--steps", "1", "--energy", "models/sand2d.pt"],
+            "the metal2d worker failed: materials.metal.energy: ",
+        ),
+    ],
+)
+def test_bad_implicit_bench_runs_fail_with_one_line(args, message):
+    """Checked before any worker starts, or the worker's own error (a model for another
+    material) on one line, not the launcher's traceback."""
+    res = pnetsim("bench", "implicit", "--cases", "sand2d", *args)
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and message in res.stderr, res.stderr
+
+
 def test_bad_scene_file_names_the_key(tmp_path):
     scene = tmp_path / "bad.toml"
     scene.write_text((ROOT / "runs/elastic2d.toml").read_text().replace("nu = 0.3", "nu = 0.7"))
