@@ -419,16 +419,24 @@ MEDIAN_KEYS = ("t_implicit", "t_explicit", "K", "speed_ratio")
 
 def summarize_runs(runs: list[dict]) -> dict:
     """One case's worker runs as one record: the run of median K (its iteration counts, stages
-    and memory) with the medians of the step times, K and the ratio over all runs, and the
-    ratio's ``ratio_range`` (min, max). A failed run makes the record that run's. One run is
+    and memory) with the medians of the step times, K and the ratio over all runs, the ratio's
+    ``ratio_range`` (min, max) and ``ratio_of_minima``, the ratio the least disturbed implicit
+    and explicit step times give (a busy machine only ever slows a step down, so each minimum
+    is the closest to a quiet one). A failed run makes the record that run's. One run is
     returned as it is, with a range of one value."""
     failed = [r for r in runs if r["failure"]]
     if failed:
-        return failed[0] | {"ratio_range": (math.nan, math.nan), "runs": len(runs)}
+        return failed[0] | {
+            "ratio_range": (math.nan, math.nan), "ratio_of_minima": math.nan, "runs": len(runs)
+        }  # fmt: skip
     middle = sorted(runs, key=lambda r: r["K"])[(len(runs) - 1) // 2]
     ratios = [r["speed_ratio"] for r in runs]
     medians = {k: statistics.median(r[k] for r in runs) for k in MEDIAN_KEYS}
-    return middle | medians | {"ratio_range": (min(ratios), max(ratios)), "runs": len(runs)}
+    steps = middle["dt_implicit"] / middle["dt_explicit"]  # explicit steps per implicit one
+    of_minima = steps * min(r["t_explicit"] for r in runs) / min(r["t_implicit"] for r in runs)
+    return middle | medians | {
+        "ratio_range": (min(ratios), max(ratios)), "ratio_of_minima": of_minima, "runs": len(runs)
+    }  # fmt: skip
 
 
 def run_implicit_benchmark(
@@ -455,7 +463,8 @@ def run_implicit_benchmark(
         if r["solver_output"]:
             print(f"==== {r['case']}: output of the PETSc options ====\n{r['solver_output']}\n")
     repeated = (
-        f"; {repeat} worker runs per case: median times, K and ratio, the ratio's range in brackets"
+        f"; {repeat} worker runs per case: median times, K and ratio, the ratio's range in "
+        f"brackets, then the ratio of the minimum step times"
         if repeat > 1
         else ""
     )
@@ -482,7 +491,12 @@ def run_implicit_benchmark(
             f"{r['objective_per_newton']:>7.1f}{contraction:>6}{yielding:>5}{r['cutbacks']:>4}"
             f"{r['bytes_per_particle'] / 1e3:>8.1f}{r['rebuilds']:>5}"
             f"{r['implicit_cfl']:>9.3g}{'mf' if r['matrix_free'] else 'aij':>4}"
-            + (f"  [{r['ratio_range'][0]:.2f}, {r['ratio_range'][1]:.2f}]" if repeat > 1 else "")
+            + (
+                f"  [{r['ratio_range'][0]:.2f}, {r['ratio_range'][1]:.2f}]"
+                f" min {r['ratio_of_minima']:.2f}"
+                if repeat > 1
+                else ""
+            )
         )
         if r["failure"]:
             print(f"  {r['case']} failed: {r['failure']}")

@@ -64,9 +64,10 @@ def test_the_worker_record_is_found_among_what_petsc_options_print():
     assert split_worker_output("no record here")[0] is None
 
 
-def _run(K, ratio, failure=None, fp=3.5):
-    return {"K": K, "speed_ratio": ratio, "t_implicit": K * 1e-3, "t_explicit": 1e-3,
-            "fixed_point": fp, "failure": failure}  # fmt: skip
+def _run(K, ratio, failure=None, fp=3.5, t_exp=1e-3):
+    return {"K": K, "speed_ratio": ratio, "t_implicit": K * 1e-3, "t_explicit": t_exp,
+            "dt_implicit": 1e-3, "dt_explicit": 1e-4, "fixed_point": fp,
+            "failure": failure}  # fmt: skip
 
 
 def test_repeated_runs_give_medians_and_the_ratio_range():
@@ -81,6 +82,9 @@ def test_repeated_runs_give_medians_and_the_ratio_range():
     assert two["K"] == 11.0 and two["fixed_point"] == 3.5 and two["ratio_range"] == (1.0, 1.2)
     one = summarize_runs([_run(9.0, 1.1)])
     assert (one["K"], one["ratio_range"], one["runs"]) == (9.0, (1.1, 1.1), 1)
+    # the least disturbed steps, each from its own run: 10 explicit steps of 0.9 ms per 12 ms
+    drift = summarize_runs([_run(12.0, 0.8, t_exp=1.0e-3), _run(14.0, 0.6, t_exp=0.9e-3)])
+    assert drift["ratio_of_minima"] == pytest.approx(10 * 0.9e-3 / 12e-3)
 
 
 def test_a_failed_run_is_the_repeated_cases_record():

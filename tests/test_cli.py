@@ -218,14 +218,17 @@ def test_bench_quick_prints_a_row_per_case_with_a_speedup():
 
 
 def test_bench_implicit_repeated_prints_medians_and_the_ratio_range():
-    """Two worker runs of one case: one row, its ratio's range in brackets around the median."""
+    """Two worker runs of one case: one row, its ratio's range in brackets around the median,
+    then the ratio of the minimum step times."""
     res = pnetsim("bench", "implicit", "--cases", "sand2d_coarse", "--steps", "1", "--repeat", "2")
     assert res.returncode == 0, res.stderr
     assert "2 worker runs per case" in res.stdout
     (row,) = [line for line in res.stdout.splitlines() if line.startswith("sand2d_coarse ")]
     ratio = float(row.split()[9])
-    low, high = (float(v) for v in row.partition("[")[2].rstrip("]").split(","))
+    bracket, _, minima = row.partition("[")[2].partition("]")
+    low, high = (float(v) for v in bracket.split(","))
     assert 0 < low <= ratio <= high
+    assert minima.split()[0] == "min" and float(minima.split()[1]) > 0
     res = pnetsim("bench", "implicit", "--repeat", "0")
     assert res.returncode == 2 and "--repeat" in res.stderr
 
