@@ -228,6 +228,32 @@ def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_their
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"snes_lag_jacobian": "-2"}, "-snes_lag_jacobian: -2 keeps the run's first"),
+        ({"snes_type": "ngmres", "npc_snes_type": "newtonls"}, "-npc_snes_type: a nonlinear"),
+        ({"snes_fd": ""}, "-snes_fd: pnetsim sets its own Newton matrix"),
+        ({"snes_mf": "", "pc_type": "jacobi"}, "-snes_mf: PETSc's finite-difference operator"),
+    ],
+)
+def test_a_newton_matrix_option_pnetsim_refuses_stops_every_rank_before_the_run_writes(
+    shared_dir, options, message
+):
+    """Read from the options database, which every rank shares: every rank raises alike, and
+    the run directory is never created."""
+    from pnetsim.errors import SceneError
+
+    implicit = _falling_block(0.008)
+    implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
+    out = shared_dir / "refused"
+    with petsc_options(**options), pytest.raises(SceneError) as info:
+        Simulation(scene_from_dict(implicit), out, MPI.COMM_WORLD, progress="none")
+    assert message in str(info.value) and "\n" not in str(info.value), info.value
+    assert_all_ranks(not out.exists(), "no run directory")
+
+
+@pytest.mark.mpi
 def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
     """-snes_mf (finite-difference products of ∇E, no preconditioner) minimizes the same
     energy: its run ends where the default solver's does, to the velocity tolerance over the
