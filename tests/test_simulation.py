@@ -10,7 +10,7 @@ from conftest import assert_all_ranks, petsc_options, scene_dict
 from mpi4py import MPI
 
 from pnetsim.config import scene_from_dict
-from pnetsim.errors import SimulationError
+from pnetsim.errors import OptionsError, SceneError, SimulationError
 from pnetsim.io import list_frames, read_frame
 from pnetsim.simulation import Simulation
 
@@ -228,32 +228,6 @@ def test_petsc_options_no_solver_read_are_named_once_the_solvers_have_read_their
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize(
-    ("options", "message"),
-    [
-        ({"snes_lag_jacobian": "-2"}, "-snes_lag_jacobian: -2 keeps the run's first"),
-        ({"snes_type": "ngmres", "npc_snes_type": "newtonls"}, "-npc_snes_type: a nonlinear"),
-        ({"snes_fd": ""}, "-snes_fd: pnetsim sets its own Newton matrix"),
-        ({"snes_mf": "", "pc_type": "jacobi"}, "-snes_mf: PETSc's finite-difference operator"),
-    ],
-)
-def test_a_newton_matrix_option_pnetsim_refuses_stops_every_rank_before_the_run_writes(
-    shared_dir, options, message
-):
-    """Read from the options database, which every rank shares: every rank raises alike, and
-    the run directory is never created."""
-    from pnetsim.errors import SceneError
-
-    implicit = _falling_block(0.008)
-    implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
-    out = shared_dir / "refused"
-    with petsc_options(**options), pytest.raises(SceneError) as info:
-        Simulation(scene_from_dict(implicit), out, MPI.COMM_WORLD, progress="none")
-    assert message in str(info.value) and "\n" not in str(info.value), info.value
-    assert_all_ranks(not out.exists(), "no run directory")
-
-
-@pytest.mark.mpi
 def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
     """-snes_mf (finite-difference products of ∇E, no preconditioner) minimizes the same
     energy: its run ends where the default solver's does, to the velocity tolerance over the
@@ -280,27 +254,58 @@ def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize(
-    ("options", "message"),
+    ("error", "options", "message"),
     [
-        ({"snes_type": "newtonlss"}, "implicit solver: Unable to find requested SNES type"),
-        ({"ksp_rtol": "abc"}, "implicit solver: Input string abc has no numeric value"),
-        ({"robust_pc_type": "gamgg"}, "robust linear solver: Unable to find requested PC type"),
-        ({"da_processors_x": "5"}, "could not set up the grid: Too many processors in X"),
-        ({"pnetsim_jacobian_per_step": "3"}, "-pnetsim_jacobian_per_step: must be true or false"),
+        (
+            OptionsError,
+            {"snes_type": "newtonlss"},
+            "implicit solver: Unable to find requested SNES type",
+        ),
+        (
+            OptionsError,
+            {"ksp_rtol": "abc"},
+            "implicit solver: Input string abc has no numeric value",
+        ),
+        (
+            OptionsError,
+            {"robust_pc_type": "gamgg"},
+            "robust linear solver: Unable to find requested PC type",
+        ),
+        (
+            OptionsError,
+            {"da_processors_x": "5"},
+            "could not set up the grid: Too many processors in X",
+        ),
+        (
+            OptionsError,
+            {"pnetsim_jacobian_per_step": "3"},
+            "-pnetsim_jacobian_per_step: must be true or false",
+        ),
+        (SceneError, {"snes_lag_jacobian": "-2"}, "-snes_lag_jacobian: -2 keeps the run's first"),
+        (
+            SceneError,
+            {"snes_type": "ngmres", "npc_snes_type": "newtonls"},
+            "-npc_snes_type: a nonlinear",
+        ),
+        (SceneError, {"snes_fd": ""}, "-snes_fd: pnetsim sets its own Newton matrix"),
+        (
+            SceneError,
+            {"snes_mf": "", "pc_type": "jacobi"},
+            "-snes_mf: PETSc's finite-difference operator",
+        ),
     ],
 )
-def test_a_petsc_option_petsc_refuses_stops_every_rank_before_the_run_writes(
-    shared_dir, options, message
+def test_an_option_refused_stops_every_rank_before_the_run_writes(
+    shared_dir, error, options, message
 ):
-    """A value PETSc refuses is an OptionsError on every rank alike (so the CLI prints one line
-    and no rank is left in a collective), naming what was being set up and PETSc's reason;
-    the run directory is never created."""
-    from pnetsim.errors import OptionsError
-
+    """A value PETSc refuses (an OptionsError naming what was being set up and PETSc's reason)
+    or a Newton-matrix option pnetsim refuses (a SceneError) is raised on every rank alike, as
+    both read the options database every rank shares (so the CLI prints one line and no rank
+    is left in a collective); the run directory is never created."""
     implicit = _falling_block(0.008)
     implicit["integrator"] = {"type": "implicit", "dt": 2e-3}
     out = shared_dir / "refused"
-    with petsc_options(**options), pytest.raises(OptionsError) as info:
+    with petsc_options(**options), pytest.raises(error) as info:
         Simulation(scene_from_dict(implicit), out, MPI.COMM_WORLD, progress="none")
     assert message in str(info.value) and "\n" not in str(info.value), info.value
     assert_all_ranks(not out.exists(), "no run directory")
