@@ -63,7 +63,7 @@ import typing
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from pnetsim.errors import PnetsimError
+from pnetsim.errors import ERROR_PREFIX, PnetsimError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -361,8 +361,6 @@ def _worker(
 
 #: Marks the worker's one result line among whatever else PETSc options make it print.
 RECORD_PREFIX = "pnetsim-bench-record: "
-#: How a worker states the error it stops on (stderr, rank 0), as the CLI does.
-ERROR_PREFIX = "pnetsim: error: "
 
 
 #: ``--energy`` values that name no file (``_worker``).

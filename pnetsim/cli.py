@@ -191,11 +191,10 @@ def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
         unknown = sorted(set(cases) - set(SCENES))
         if unknown:
             _fail(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(SCENES)}")
-        for name, value in (("--repeat", args.repeat), ("--ranks", args.ranks)):
-            if value < 1:
-                _fail(f"{name}: expected a positive count, got {value}")
-        if args.steps is not None and args.steps < 1:
-            _fail(f"--steps: expected a positive count, got {args.steps}")
+        for name in ("repeat", "ranks", "steps"):  # --steps may be left out (None)
+            value = getattr(args, name)
+            if value is not None and value < 1:
+                _fail(f"--{name}: expected a positive count, got {value}")
         energy = args.energy
         if energy is not None and energy not in ENERGY_KEYWORDS:
             if not Path(energy).is_file():
@@ -269,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         _init_petsc(petsc_args)
     elif petsc_args and args.command != "bench":
         _parser().error(f"{args.command} takes no PETSc options: {' '.join(petsc_args)}")
-    from pnetsim.errors import PnetsimError
+    from pnetsim.errors import ERROR_PREFIX, PnetsimError
 
     commands = {
         "run": _cmd_run,
@@ -282,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     except (PnetsimError, _UsageError) as exc:
         # Raised on every rank alike (validation and collective checks): exit cleanly.
         if _rank() == 0:
-            print(f"pnetsim: error: {exc}", file=sys.stderr)
+            print(f"{ERROR_PREFIX}{exc}", file=sys.stderr)
         return 2
     except Exception:
         # A bug on one rank would leave the others blocked in a collective: abort the job.

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+#: How the command line states an error, on one line of stderr (argparse's own form for
+#: ``prog = "pnetsim"``); the implicit bench's workers print theirs alike, for it to read back.
+ERROR_PREFIX = "pnetsim: error: "
+
 
 class PnetsimError(RuntimeError):
     """Base class of every error pnetsim raises on purpose (the CLI prints it on one line)."""
