@@ -8,7 +8,8 @@ pattern built even where the step was matrix-free), it times
 (median of ``--repeat``): a matrix-pattern rebuild (``ActiveSystem._build_matrix``, what a
 moving body pays every step); PETSc's COO preallocation of the same entries in the row order
 pnetsim uses and in pair-major order (each node pair's d×d block together, the order before
-this stop); the gather of F(v) and the scatter of stresses (µs per particle); one Hessian
+this stop); the particles' stencils of a step (``ParticleStencils``: in 2D their table),
+the gather of F(v) and the scatter of stresses (µs per particle); one Hessian
 accumulation into the COO values; where the case's Newton matrix is matrix-free, the operator's
 set-up per Newton matrix and one product H x.
 """
@@ -34,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     from mpi4py import MPI
     from petsc4py import PETSc
 
-    from pnetsim.assembly.deformation import gather_deformation, scatter_stress
+    from pnetsim.assembly.deformation import ParticleStencils
     from pnetsim.assembly.hessian import accumulate_hessian
     from pnetsim.bench_implicit import elastic_case, median_seconds
 
@@ -81,22 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     u = rng.standard_normal((sys_.slot_global.shape[0], d))  # the slots
     light = rng.standard_normal((sys_.node_slot.shape[0], d))  # the ghosted block
     F = np.empty_like(p.F)
-    slot = sys_.node_slot
-    gather = median_seconds(
-        lambda: gather_deformation(
-            u, light, slot, grid.inv_dx, sys_.origin, sys_.strides, dt, p.x, p.F, F
+    tabulate = median_seconds(
+        lambda: ParticleStencils(
+            p.x, grid.inv_dx, sys_.origin, sys_.strides, sys_.node_slot, light
         ),
         args.repeat,
         warmup=False,
     )
+    st = ParticleStencils(p.x, grid.inv_dx, sys_.origin, sys_.strides, sys_.node_slot, light)
+    gather = median_seconds(lambda: st.gather(u, dt, p.F, F), args.repeat, warmup=False)
     f = np.zeros_like(u)
-    scatter = median_seconds(
-        lambda: scatter_stress(
-            F, p.F, p.vol0, dt, p.x, grid.inv_dx, sys_.origin, sys_.strides, slot, f
-        ),
-        args.repeat,
-        warmup=False,
-    )
+    scatter = median_seconds(lambda: st.scatter(F, p.F, p.vol0, dt, f), args.repeat, warmup=False)
     H = np.zeros((len(p), d * d, d * d))
     H[:, range(d * d), range(d * d)] = 1.0
     accumulate = median_seconds(
@@ -114,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  pattern rebuild                      {rebuild:8.3f} s")
     for k, t in coo.items():
         print(f"  COO preallocation, {k:<17} {t:8.3f} s")
+    print(f"  stencils of a step                   {tabulate * 1e6 / n:8.3f} µs per particle")
     print(f"  gather F(v)                          {gather * 1e6 / n:8.3f} µs per particle")
     print(f"  scatter stresses                     {scatter * 1e6 / n:8.3f} µs per particle")
     print(f"  Hessian accumulation                 {accumulate * 1e6 / n:8.3f} µs per particle")
@@ -125,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             H[sl] = pot.energies[i].hessian(pot.F[sl])
         fixed = pot.fixed
         prepare = median_seconds(
-            lambda: op.set_particles(H, p.F, p.vol0, dt, p.x, fixed), args.repeat, warmup=False
+            lambda: op.set_particles(H, p.F, p.vol0, dt, st, fixed), args.repeat, warmup=False
         )
         X, Y = sys_.create_vec(), sys_.create_vec()
         X.setRandom()

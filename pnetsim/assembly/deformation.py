@@ -15,9 +15,12 @@ O(particles + active nodes) whatever the grid's size; a node without a slot cont
 the velocity ``light`` holds for it (the prescribed velocity of a light node, zero on empty
 ones). Forces go to the slots only: nodes without one are no unknowns. Positions are
 indexed through the ghosted block's global origin and ``block_strides``; every particle's
-stencil lies inside the block. One compiled kernel per dimension, its loops over the 3^d
-nodes unrolled (``assembly.stencil`` gives the same nodes and gradients through per-node
-arrays, for the Hessian).
+stencil lies inside the block. Particles do not move while a step is solved, so ``ParticleStencils``
+keeps what the two maps read for the whole step: in 2D a table of each particle's 9 slots and
+∇w_iq, and the light nodes' part of Σ_i v_i ⊗ ∇w_iq (the Newton operator's products read the
+same table, ``assembly.operator``); in 3D the kernels recompute the weights in every call.
+One compiled kernel per dimension, its loops over the 3^d nodes unrolled (``assembly.stencil``
+gives the same nodes and gradients through per-node arrays, for the Hessian).
 """
 
 from __future__ import annotations
@@ -46,27 +49,47 @@ def base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz):
 
 
 @nb.njit(cache=True)
-def _gather_2d(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
+def _tabulate_2d(x, inv_dx, origin, strides, node_slot, light, slots, grad, light_grad):
+    """slots[q, k], grad[q, k] ← the slot (−1: none) and ∇w_kq of the 9 nodes k of particle q
+    (row-major); light_grad[q] ← Σ_k light_k ⊗ ∇w_kq over its nodes without a slot."""
     sy = strides[1]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for q in range(x.shape[0]):
         flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
-        g00 = g01 = g10 = g11 = 0.0
+        l00 = l01 = l10 = l11 = 0.0
         for j in range(3):
-            row = flat0 + j * sy
             for i in range(3):
-                n = row + i
-                gx = dwx[i] * wy[j]
-                gy = wx[i] * dwy[j]
+                k = 3 * j + i
+                n = flat0 + j * sy + i
+                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
+                grad[q, k, 0], grad[q, k, 1] = gx, gy
                 s = node_slot[n]
-                if s >= 0:
-                    u0, u1 = u[s, 0], u[s, 1]
-                else:
+                slots[q, k] = s
+                if s < 0:
                     u0, u1 = light[n, 0], light[n, 1]
-                g00 += u0 * gx
-                g01 += u0 * gy
-                g10 += u1 * gx
-                g11 += u1 * gy
+                    l00 += u0 * gx
+                    l01 += u0 * gy
+                    l10 += u1 * gx
+                    l11 += u1 * gy
+        light_grad[q, 0, 0], light_grad[q, 0, 1] = l00, l01
+        light_grad[q, 1, 0], light_grad[q, 1, 1] = l10, l11
+
+
+@nb.njit(cache=True)
+def _gather_2d(slots, grad, light_grad, u, dt, Fn, F):
+    for q in range(slots.shape[0]):
+        g00, g01 = light_grad[q, 0, 0], light_grad[q, 0, 1]
+        g10, g11 = light_grad[q, 1, 0], light_grad[q, 1, 1]
+        for k in range(9):
+            s = slots[q, k]
+            if s < 0:
+                continue
+            gx, gy = grad[q, k, 0], grad[q, k, 1]
+            u0, u1 = u[s, 0], u[s, 1]
+            g00 += u0 * gx
+            g01 += u0 * gy
+            g10 += u1 * gx
+            g11 += u1 * gy
         for b in range(2):
             f0, f1 = Fn[q, 0, b], Fn[q, 1, b]
             F[q, 0, b] = f0 + dt * (g00 * f0 + g01 * f1)
@@ -102,34 +125,21 @@ def _gather_3d(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
                 )
 
 
-def gather_deformation(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
-    """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle, with v_i = u[slot] on the
-    slots (``u`` ``(slots, d)``) and ``light[i]`` elsewhere (``(block nodes, d)``)."""
-    kernel = _gather_2d if x.shape[1] == 2 else _gather_3d
-    kernel(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F)
-
-
 @nb.njit(cache=True)
-def _scatter_2d(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
-    sy = strides[1]
-    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    for q in range(x.shape[0]):
-        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
+def _scatter_2d(slots, grad, P, Fn, vol0, dt, f):
+    for q in range(slots.shape[0]):
         s = dt * vol0[q]
         a00 = s * (P[q, 0, 0] * Fn[q, 0, 0] + P[q, 0, 1] * Fn[q, 0, 1])
         a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1])
         a10 = s * (P[q, 1, 0] * Fn[q, 0, 0] + P[q, 1, 1] * Fn[q, 0, 1])
         a11 = s * (P[q, 1, 0] * Fn[q, 1, 0] + P[q, 1, 1] * Fn[q, 1, 1])
-        for j in range(3):
-            row = flat0 + j * sy
-            for i in range(3):
-                sl = node_slot[row + i]
-                if sl < 0:  # no unknown: its force is nobody's
-                    continue
-                gx = dwx[i] * wy[j]
-                gy = wx[i] * dwy[j]
-                f[sl, 0] += a00 * gx + a01 * gy
-                f[sl, 1] += a10 * gx + a11 * gy
+        for k in range(9):
+            sl = slots[q, k]
+            if sl < 0:  # no unknown: its force is nobody's
+                continue
+            gx, gy = grad[q, k, 0], grad[q, k, 1]
+            f[sl, 0] += a00 * gx + a01 * gy
+            f[sl, 1] += a10 * gx + a11 * gy
 
 
 @nb.njit(cache=True)
@@ -159,8 +169,60 @@ def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
                         f[sl, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
 
 
-def scatter_stress(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
-    """f[slot(i)] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``f``,
-    ``(slots, d)``), for the nodes i with a slot."""
-    kernel = _scatter_2d if x.shape[1] == 2 else _scatter_3d
-    kernel(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f)
+class ParticleStencils:
+    """The particles' stencils on the active system's slots for one step: their positions, the
+    slot numbering (``ActiveSystem.node_slot``, the ghosted block's origin and strides) and the
+    light nodes' velocities ``light`` (``(block nodes, d)``, zero on empty nodes) stay fixed
+    while the step is solved.
+
+    In 2D they are tabulated once (``slots`` (N, 9), ``grad`` = ∇w_iq (N, 9, 2), and
+    ``light_grad`` = Σ_{i light} v_i ⊗ ∇w_iq (N, 2, 2)): the gather and the scatter read the
+    table instead of recomputing the weights, at less than half their cost. In 3D the kernels
+    recompute them in every call: filling a 27-node table cost about what it saved
+    (bench/README.md, "The step's stencil table")."""
+
+    def __init__(
+        self,
+        x: np.ndarray,
+        inv_dx: float,
+        origin: np.ndarray,
+        strides: np.ndarray,
+        node_slot: np.ndarray,
+        light: np.ndarray,
+    ) -> None:
+        self.x, self.inv_dx, self.origin, self.strides = x, inv_dx, origin, strides
+        self.node_slot, self.light = node_slot, light
+        self.dim = x.shape[1]
+        if self.dim == 2:
+            n = x.shape[0]
+            self.slots = np.empty((n, 9), np.int32)
+            self.grad = np.empty((n, 9, 2))
+            self.light_grad = np.empty((n, 2, 2))
+            _tabulate_2d(
+                x, inv_dx, origin, strides, node_slot, light, self.slots, self.grad,
+                self.light_grad,
+            )  # fmt: skip
+
+    def gather(self, u: np.ndarray, dt: float, Fn: np.ndarray, F: np.ndarray) -> None:
+        """F[q] ← (I + Δt Σ_i v_i ⊗ ∇w_iq) Fn[q] for every particle, with v_i = u[slot] on the
+        slots (``u`` ``(slots, d)``) and ``light[i]`` elsewhere."""
+        if self.dim == 2:
+            _gather_2d(self.slots, self.grad, self.light_grad, u, dt, Fn, F)
+        else:
+            _gather_3d(
+                u, self.light, self.node_slot, self.inv_dx, self.origin, self.strides, dt,
+                self.x, Fn, F,
+            )  # fmt: skip
+
+    def scatter(
+        self, P: np.ndarray, Fn: np.ndarray, vol0: np.ndarray, dt: float, f: np.ndarray
+    ) -> None:
+        """f[slot(i)] += Δt V⁰_q P_q Fn_qᵀ ∇w_iq, summed over particles (ADD into ``f``,
+        ``(slots, d)``), for the nodes i with a slot."""
+        if self.dim == 2:
+            _scatter_2d(self.slots, self.grad, P, Fn, vol0, dt, f)
+        else:
+            _scatter_3d(
+                P, Fn, vol0, dt, self.x, self.inv_dx, self.origin, self.strides,
+                self.node_slot, f,
+            )  # fmt: skip

@@ -10,9 +10,10 @@ dominates (implicit CFL number c Δt / Δx of a few), preconditioned by the diag
 
     diag(H)_{iγ} = m_i + Δt² Σ_q V⁰_q Σ_{βε} A^q_{γβ, γε} b_{iqβ} b_{iqε},   b_iq = (F^n_q)ᵀ ∇w_iq.
 
-In 2D each particle's stencil (its slots and b_iq) is tabulated once per Newton matrix, the
-diagonal in the same pass (``particle_data``); in 3D it is recomputed in every product, which
-measured faster there.
+In 2D the products read the step's stencil table (each particle's slots and ∇w_iq,
+``deformation.ParticleStencils``) and, per Newton matrix, C_q = Δt² V⁰_q Mᵀ A_q M, A_q in ∇v's
+coordinates (M: ΔF = Δt ∇v F^n_q), with the diagonal from the same pass (``particle_data``); in
+3D the stencil is recomputed in every product, which measured faster there.
 
 Constrained components are identity rows and columns, as in the assembled matrix
 (``hessian.constrain_values``). ``HessianOperator`` is the context of a petsc4py Python matrix
@@ -25,55 +26,56 @@ import numba as nb
 import numpy as np
 from petsc4py import PETSc
 
-from pnetsim.assembly.deformation import base_node_2d, base_node_3d
+from pnetsim.assembly.deformation import ParticleStencils, base_node_3d
 from pnetsim.grid import Grid
 
 
 @nb.njit(cache=True)
-def _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C, diag):
-    """slots[q, k], b[q, k] = (F^n_q)ᵀ ∇w_kq for the 9 nodes k of particle q (row-major),
-    C_q = Δt² V⁰_q A_q, and the particle part of diag H per slot (ADD into ``diag``)."""
-    sy = strides[1]
-    wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    for q in range(x.shape[0]):
-        flat0 = base_node_2d(x, q, inv_dx, origin, sy, wx, dwx, wy, dwy)
+def _prepare_2d(Hq, Fn, vol0, dt, slots, grad, C, diag):
+    """C_q = Δt² V⁰_q Mᵀ A_q M, the block in ∇v's coordinates (ΔF = Δt ∇v F^n_q, so
+    C_q[(a c), (a' c')] = Δt² V⁰_q Σ_{b b'} F^n_{cb} A_q[(a b), (a' b')] F^n_{c'b'}), and the
+    particle part of diag H per slot from the 9 nodes' ∇w_kq (ADD into ``diag``)."""
+    for q in range(slots.shape[0]):
         s = dt * dt * vol0[q]
-        for r in range(4):
-            for c in range(4):
-                C[q, r, c] = s * Hq[q, r, c]
-        for j in range(3):
-            for i in range(3):
-                k = 3 * j + i
-                n = node_slot[flat0 + j * sy + i]
-                slots[q, k] = n
-                gx, gy = dwx[i] * wy[j], wx[i] * dwy[j]
-                b0 = Fn[q, 0, 0] * gx + Fn[q, 1, 0] * gy
-                b1 = Fn[q, 0, 1] * gx + Fn[q, 1, 1] * gy
-                b[q, k, 0], b[q, k, 1] = b0, b1
-                if n < 0:
-                    continue
-                for g in range(2):
-                    r = 2 * g
-                    acc = C[q, r, r] * b0 * b0 + C[q, r + 1, r + 1] * b1 * b1
-                    acc += (C[q, r, r + 1] + C[q, r + 1, r]) * b0 * b1
-                    diag[n, g] += acc
+        f00, f01, f10, f11 = Fn[q, 0, 0], Fn[q, 0, 1], Fn[q, 1, 0], Fn[q, 1, 1]
+        for a in range(2):
+            for e in range(2):  # the (a, e) 2×2 block: Fⁿ A_ae Fⁿᵀ
+                r, c = 2 * a, 2 * e
+                h00, h01 = Hq[q, r, c], Hq[q, r, c + 1]
+                h10, h11 = Hq[q, r + 1, c], Hq[q, r + 1, c + 1]
+                t00, t01 = f00 * h00 + f01 * h10, f00 * h01 + f01 * h11  # Fⁿ A_ae
+                t10, t11 = f10 * h00 + f11 * h10, f10 * h01 + f11 * h11
+                C[q, r, c] = s * (t00 * f00 + t01 * f01)
+                C[q, r, c + 1] = s * (t00 * f10 + t01 * f11)
+                C[q, r + 1, c] = s * (t10 * f00 + t11 * f01)
+                C[q, r + 1, c + 1] = s * (t10 * f10 + t11 * f11)
+        for k in range(9):
+            n = slots[q, k]
+            if n < 0:
+                continue
+            gx, gy = grad[q, k, 0], grad[q, k, 1]
+            for g in range(2):
+                r = 2 * g
+                acc = C[q, r, r] * gx * gx + C[q, r + 1, r + 1] * gy * gy
+                acc += (C[q, r, r + 1] + C[q, r + 1, r]) * gx * gy
+                diag[n, g] += acc
 
 
 @nb.njit(cache=True)
-def _apply_2d(slots, b, C, u, f):
+def _apply_2d(slots, grad, C, u, f):
     for q in range(slots.shape[0]):
-        g0 = g1 = g2 = g3 = 0.0  # ΔF / Δt = Σ_k u_k ⊗ b_k, row-major
+        g0 = g1 = g2 = g3 = 0.0  # Σ_k u_k ⊗ ∇w_kq, row-major
         for k in range(9):
             n = slots[q, k]
             if n < 0:  # no unknown: the direction is zero there
                 continue
-            b0, b1 = b[q, k, 0], b[q, k, 1]
+            b0, b1 = grad[q, k, 0], grad[q, k, 1]
             u0, u1 = u[n, 0], u[n, 1]
             g0 += u0 * b0
             g1 += u0 * b1
             g2 += u1 * b0
             g3 += u1 * b1
-        # ΔP = C_q ΔF, in scalars rather than small work arrays
+        # C_q times it, in scalars rather than small work arrays
         p0 = C[q, 0, 0] * g0 + C[q, 0, 1] * g1 + C[q, 0, 2] * g2 + C[q, 0, 3] * g3
         p1 = C[q, 1, 0] * g0 + C[q, 1, 1] * g1 + C[q, 1, 2] * g2 + C[q, 1, 3] * g3
         p2 = C[q, 2, 0] * g0 + C[q, 2, 1] * g1 + C[q, 2, 2] * g2 + C[q, 2, 3] * g3
@@ -82,7 +84,7 @@ def _apply_2d(slots, b, C, u, f):
             n = slots[q, k]
             if n < 0:
                 continue
-            b0, b1 = b[q, k, 0], b[q, k, 1]
+            b0, b1 = grad[q, k, 0], grad[q, k, 1]
             f[n, 0] += p0 * b0 + p1 * b1
             f[n, 1] += p2 * b0 + p3 * b1
 
@@ -171,25 +173,26 @@ def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
 
 
 def particle_data(
-    Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, n_slots, reuse: tuple | None = None
+    Hq, Fn, vol0, dt, stencils: ParticleStencils, n_slots: int, reuse: tuple | None = None
 ) -> tuple:
-    """What the products read per particle, prepared once per Newton matrix. 2D: each
-    particle's 9 slots, b_iq = (F^n_q)ᵀ ∇w_iq and C_q = Δt² V⁰_q A_q (``_stencil_2d``), so a
-    product reads them instead of recomputing the weights (``bench/assembly_bench.py``), and
-    diag H's particle part on the ``n_slots`` slots, accumulated in the same pass; the
-    per-particle tables are written into those of ``reuse`` (an earlier result) where the
-    particle count is the same. 3D: the inputs as they are: there the 27-node stencil's 0.8 kB
-    per particle made products slower than recomputing it."""
-    if x.shape[1] == 2:
-        n = x.shape[0]
-        if reuse is not None and len(reuse) == 4 and reuse[0].shape[0] == n:
-            slots, b, C = reuse[:3]
+    """What the products read per particle, prepared once per Newton matrix. 2D: the step's
+    stencil table (each particle's 9 slots and ∇w_iq, ``stencils``), C_q = Δt² V⁰_q Mᵀ A_q M in
+    ∇v's coordinates (``_prepare_2d``), so a product reads them instead of recomputing the
+    weights (``bench/assembly_bench.py``), and diag H's particle part on the ``n_slots``
+    slots, accumulated in the same pass; C is written into that of ``reuse`` (an earlier
+    result) where the particle count is the same. 3D: the inputs as they are: there the
+    27-node stencil's 0.8 kB per particle made products slower than recomputing it."""
+    st = stencils
+    if st.dim == 2:
+        n = Fn.shape[0]
+        if reuse is not None and len(reuse) == 4 and reuse[2].shape[0] == n:
+            C = reuse[2]
         else:
-            slots, b, C = np.empty((n, 9), np.int32), np.empty((n, 9, 2)), np.empty((n, 4, 4))
+            C = np.empty((n, 4, 4))
         diag = np.zeros((n_slots, 2))
-        _stencil_2d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, slots, b, C, diag)
-        return slots, b, C, diag
-    return Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot
+        _prepare_2d(Hq, Fn, vol0, dt, st.slots, st.grad, C, diag)
+        return st.slots, st.grad, C, diag
+    return Hq, Fn, vol0, dt, st.x, st.inv_dx, st.origin, st.strides, st.node_slot
 
 
 def apply_hessian(data: tuple, u, f) -> None:
@@ -246,16 +249,13 @@ class HessianOperator:
         Fn: np.ndarray,
         vol0: np.ndarray,
         dt: float,
-        x: np.ndarray,
+        stencils: ParticleStencils,
         fixed: np.ndarray,
     ) -> None:
-        """A_q per particle (``Hq``, (N, d², d²)), F^n, V⁰, Δt, positions, and the
+        """A_q per particle (``Hq``, (N, d², d²)), F^n, V⁰, Δt, the step's stencils, and the
         constrained DOFs (bool, active layout) of the operator from now on."""
-        sys, grid = self.system, self.grid
-        self._data = particle_data(
-            Hq, Fn, vol0, dt, x, grid.inv_dx, sys.origin, sys.strides, sys.node_slot,
-            sys.slot_global.shape[0], self._data,
-        )  # fmt: skip
+        n_slots = self.system.slot_global.shape[0]
+        self._data = particle_data(Hq, Fn, vol0, dt, stencils, n_slots, self._data)
         self._fixed = fixed
 
     def _particle_part(self, kernel, u: np.ndarray | None, out: PETSc.Vec) -> None:

@@ -19,7 +19,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from pnetsim import log
-from pnetsim.assembly.deformation import gather_deformation, scatter_stress
+from pnetsim.assembly.deformation import ParticleStencils
 from pnetsim.assembly.operator import HessianOperator
 from pnetsim.assembly.system import ActiveSystem
 from pnetsim.errors import OptionsError
@@ -74,6 +74,9 @@ class IncrementalPotential:
         sys.to_grid(np.zeros(sys.n_local * d), self._light_global, v_light)
         self.grid.da.globalToLocal(self._light_global, self._light_local)
         self._light = self._light_local.getArray(readonly=True).reshape(-1, d)
+        self.stencils = ParticleStencils(
+            particles.x, self.grid.inv_dx, sys.origin, sys.strides, sys.node_slot, self._light
+        )
         self.set_fixed(fixed)
 
     def set_fixed(self, fixed: np.ndarray) -> None:
@@ -90,19 +93,7 @@ class IncrementalPotential:
         same = self._cached is not None and np.array_equal(self._cached, x)
         if self.grid.comm.allreduce(same, op=MPI.LAND):  # every rank decides alike
             return self.F
-        sys, grid = self.system, self.grid
-        gather_deformation(
-            sys.slots().to_slots(X),
-            self._light,
-            sys.node_slot,
-            grid.inv_dx,
-            sys.origin,
-            sys.strides,
-            self.dt,
-            self.p.x,
-            self.p.F,
-            self.F,
-        )
+        self.stencils.gather(self.system.slots().to_slots(X), self.dt, self.p.F, self.F)
         self._cached = x.copy()
         return self.F
 
@@ -140,22 +131,10 @@ class IncrementalPotential:
     def gradient(self, snes: PETSc.SNES | None, X: PETSc.Vec, G: PETSc.Vec) -> None:
         """G ← ∇E(X); ``self.reaction`` keeps the unconstrained gradient (wall reactions)."""
         with log.stage(log.ENERGY):
-            grid, sys = self.grid, self.system
             self.evaluate(X)
             P, Fn = self._stress_pair()
-            slots = sys.slots()
-            scatter_stress(
-                P,
-                Fn,
-                self.p.vol0,
-                self.dt,
-                self.p.x,
-                grid.inv_dx,
-                sys.origin,
-                sys.strides,
-                sys.node_slot,
-                slots.contributions(),
-            )
+            slots = self.system.slots()
+            self.stencils.scatter(P, Fn, self.p.vol0, self.dt, slots.contributions())
             slots.add_into(G)
             g = G.getArray()
             g += self.mass * (X.getArray(readonly=True) - self.v_star)
@@ -183,7 +162,7 @@ class IncrementalPotential:
         with log.stage(log.ASSEMBLY):
             H, Fn = self._newton_blocks(X)
             if self.operator is not None:
-                self.operator.set_particles(H, Fn, self.p.vol0, self.dt, self.p.x, self.fixed)
+                self.operator.set_particles(H, Fn, self.p.vol0, self.dt, self.stencils, self.fixed)
                 # a new state for PETSc: the preconditioner (Jacobi's diagonal) is rebuilt from
                 # these A_q, not kept from an earlier matrix on the same numbering
                 self.operator.mat.assemble()
