@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from pnetsim.errors import PnetsimError, worker_reason
+
 #: The benchmark materials: the same stiffness everywhere so the time steps agree.
 MATERIALS = {
     "sand": {"elasticity": "stvk_hencky", "plasticity": "drucker_prager", "E": 3.537e5,
@@ -118,9 +120,10 @@ def _launch(cmd: list[str]) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1",
                OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")  # fmt: skip
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if res.returncode != 0:
-        raise RuntimeError(f"benchmark command failed: {' '.join(cmd)}\n{res.stderr}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    lines = res.stdout.strip().splitlines()
+    if res.returncode != 0 or not lines:
+        raise PnetsimError(f"bench: a worker failed: {worker_reason(res)}")
+    return json.loads(lines[-1])
 
 
 def _pnetsim_cmd(case: str, ranks: int, quick: bool) -> list[str]:

@@ -63,7 +63,7 @@ import typing
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from pnetsim.errors import ERROR_PREFIX, PnetsimError
+from pnetsim.errors import ERROR_PREFIX, PnetsimError, worker_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -383,20 +383,9 @@ def _launch(case: str, ranks: int, steps, energy, sets, petsc_args: list[str]) -
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     record, solver_output = split_worker_output(res.stdout)
     if res.returncode != 0 or record is None:
-        raise PnetsimError(f"bench implicit: the {case} worker failed: {_worker_reason(res)}")
+        raise PnetsimError(f"bench implicit: the {case} worker failed: {worker_reason(res)}")
     record["solver_output"] = solver_output
     return record
-
-
-def _worker_reason(res: subprocess.CompletedProcess) -> str:
-    """A failed worker's own one-line error ("pnetsim: error: …", printed by ``_worker``), else
-    its last line of output and exit status (a crash: rerun the worker command to see it)."""
-    lines = [line.strip() for line in res.stderr.splitlines() if line.strip()]
-    for line in lines:
-        if line.startswith(ERROR_PREFIX):
-            return line.removeprefix(ERROR_PREFIX)
-    last = next((line for line in reversed(lines) if not line.startswith("-")), "no output")
-    return f"exit status {res.returncode}, last line: {last}; rerun: {' '.join(res.args)}"
 
 
 def split_worker_output(stdout: str) -> tuple[dict | None, str]:

@@ -2,9 +2,22 @@
 
 from __future__ import annotations
 
+import subprocess
+
 #: How the command line states an error, on one line of stderr (argparse's own form for
 #: ``prog = "pnetsim"``); the implicit bench's workers print theirs alike, for it to read back.
 ERROR_PREFIX = "pnetsim: error: "
+
+
+def worker_reason(res: subprocess.CompletedProcess) -> str:
+    """A failed worker's own one-line error ("pnetsim: error: …"), else its last line of
+    output and exit status (a crash: rerun the worker command to see it)."""
+    lines = [line.strip() for line in res.stderr.splitlines() if line.strip()]
+    for line in lines:
+        if line.startswith(ERROR_PREFIX):
+            return line.removeprefix(ERROR_PREFIX)
+    last = next((line for line in reversed(lines) if not line.startswith("-")), "no output")
+    return f"exit status {res.returncode}, last line: {last}; rerun: {' '.join(res.args)}"
 
 
 class PnetsimError(RuntimeError):

@@ -1,6 +1,7 @@
 """The implicit benchmark's scene cases: each builds, and a changed Δx keeps bodies on the floor."""
 
 import subprocess
+import sys
 
 import pytest
 from conftest import load_script
@@ -11,13 +12,13 @@ from pnetsim.bench_implicit import (
     SCENES,
     _load,
     _overrides,
-    _worker_reason,
     check_sets,
     elastic_case,
     random_like,
     split_worker_output,
     summarize_runs,
 )
+from pnetsim.errors import PnetsimError, worker_reason
 
 
 @pytest.mark.parametrize("case", sorted(SCENES))
@@ -216,8 +217,22 @@ def test_a_failed_worker_is_one_line_with_its_own_error_or_its_last_words():
     own = subprocess.CompletedProcess(
         ["mpiexec", "w"], 2, "", "pnetsim: error: materials.sand.energy: no file x.pt\n"
     )
-    assert _worker_reason(own) == "materials.sand.energy: no file x.pt"
+    assert worker_reason(own) == "materials.sand.energy: no file x.pt"
     crash = subprocess.CompletedProcess(
         ["mpiexec", "w"], 1, "", "Traceback\n  File x\nKeyError: 'q'\n-----\n"
     )
-    assert _worker_reason(crash) == "exit status 1, last line: KeyError: 'q'; rerun: mpiexec w"
+    assert worker_reason(crash) == "exit status 1, last line: KeyError: 'q'; rerun: mpiexec w"
+
+
+def test_a_failed_explicit_bench_worker_is_one_line_too():
+    """``pnetsim bench explicit``'s launcher raises the worker's last words as a PnetsimError
+    (the CLI prints it on one line), not a RuntimeError carrying the whole stderr."""
+    from pnetsim.bench import _launch
+
+    crash = [
+        sys.executable,
+        "-c",
+        "import sys; print('no such case: 9d', file=sys.stderr); sys.exit(3)",
+    ]
+    with pytest.raises(PnetsimError, match=r"exit status 3, last line: no such case: 9d; rerun"):
+        _launch(crash)
