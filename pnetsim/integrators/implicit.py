@@ -301,11 +301,29 @@ class ImplicitIntegrator(ParticleGridStages):
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
-        self._check_newton_matrix_options(snes, opts)
+        self._check_solver_options(snes, opts)
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
                 ksp.setNormType(MATRIX_FREE_NORM)
+        snes.setConvergenceTest(self._converged)
+        hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")
+        if hessian not in ("elastic", "network"):
+            raise SceneError(f"-{HESSIAN_OPTION}", f"must be elastic or network, got {hessian!r}")
+        for e in self.energies:
+            if e.relaxed:
+                e.hessian_kind = hessian
+        self._monitor = option_bool(MONITOR_OPTION, False)
+        return snes
+
+    def _check_solver_options(self, snes: PETSc.SNES, opts: PETSc.Options) -> None:
+        """Refuse, before any output, the solver options the implicit step cannot honour: a
+        preconditioner that needs the matrix a matrix-free solve leaves out, a KSP initial
+        guess (its vectors keep the system's first size), a trust-region SNES (its truncated
+        steps would pass pnetsim's step test), and the Newton-matrix options
+        (``_check_newton_matrix_options``)."""
+        ksp = snes.getKSP()
+        self._check_newton_matrix_options(snes, opts)
         if self.matrix_free and ksp.getPC().getType() not in MATRIX_FREE_PCS:
             raise SceneError(
                 "-pc_type",
@@ -331,15 +349,6 @@ class ImplicitIntegrator(ParticleGridStages):
                 f"convergence test measures the step (a step cut short would pass for a "
                 f"converged one); use newtonls (the default, with the energy line search) or qn",
             )
-        snes.setConvergenceTest(self._converged)
-        hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")
-        if hessian not in ("elastic", "network"):
-            raise SceneError(f"-{HESSIAN_OPTION}", f"must be elastic or network, got {hessian!r}")
-        for e in self.energies:
-            if e.relaxed:
-                e.hessian_kind = hessian
-        self._monitor = option_bool(MONITOR_OPTION, False)
-        return snes
 
     @staticmethod
     def _check_newton_matrix_options(snes: PETSc.SNES, opts: PETSc.Options) -> None:
