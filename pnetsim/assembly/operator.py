@@ -69,12 +69,12 @@ def _apply_2d(slots, grad, C, u, f):
             n = slots[q, k]
             if n < 0:  # no unknown: the direction is zero there
                 continue
-            b0, b1 = grad[q, k, 0], grad[q, k, 1]
+            gx, gy = grad[q, k, 0], grad[q, k, 1]
             u0, u1 = u[n, 0], u[n, 1]
-            g0 += u0 * b0
-            g1 += u0 * b1
-            g2 += u1 * b0
-            g3 += u1 * b1
+            g0 += u0 * gx
+            g1 += u0 * gy
+            g2 += u1 * gx
+            g3 += u1 * gy
         # C_q times it, in scalars rather than small work arrays
         p0 = C[q, 0, 0] * g0 + C[q, 0, 1] * g1 + C[q, 0, 2] * g2 + C[q, 0, 3] * g3
         p1 = C[q, 1, 0] * g0 + C[q, 1, 1] * g1 + C[q, 1, 2] * g2 + C[q, 1, 3] * g3
@@ -84,9 +84,9 @@ def _apply_2d(slots, grad, C, u, f):
             n = slots[q, k]
             if n < 0:
                 continue
-            b0, b1 = grad[q, k, 0], grad[q, k, 1]
-            f[n, 0] += p0 * b0 + p1 * b1
-            f[n, 1] += p2 * b0 + p3 * b1
+            gx, gy = grad[q, k, 0], grad[q, k, 1]
+            f[n, 0] += p0 * gx + p1 * gy
+            f[n, 1] += p2 * gx + p3 * gy
 
 
 @nb.njit(cache=True)
