@@ -146,13 +146,36 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
 
 @nb.njit(cache=True)
 def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
+    """diag H's particle part: per component γ, ∇w_iqᵀ C_γ ∇w_iq with C_γ = Δt² V⁰_q F^n_q
+    A^q_{γ·,γ·} (F^n_q)ᵀ, A_q's γ-th diagonal 3×3 block carried to ∇w once per particle rather
+    than b_iq = (F^n_q)ᵀ ∇w_iq formed at each of the 27 nodes (half the time:
+    bench/README.md, "The 3D Jacobi diagonal")."""
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    b = np.empty(3)
+    T = np.empty((3, 3))
+    C = np.empty((3, 6))  # per γ: c00, c11, c22, c01 + c10, c02 + c20, c12 + c21
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         s = dt * dt * vol0[q]
+        for g in range(3):
+            for a in range(3):  # T = Fⁿ A_γγ
+                for e in range(3):
+                    acc = 0.0
+                    for b in range(3):
+                        acc += Fn[q, a, b] * Hq[q, 3 * g + b, 3 * g + e]
+                    T[a, e] = acc
+            m00 = T[0, 0] * Fn[q, 0, 0] + T[0, 1] * Fn[q, 0, 1] + T[0, 2] * Fn[q, 0, 2]
+            m11 = T[1, 0] * Fn[q, 1, 0] + T[1, 1] * Fn[q, 1, 1] + T[1, 2] * Fn[q, 1, 2]
+            m22 = T[2, 0] * Fn[q, 2, 0] + T[2, 1] * Fn[q, 2, 1] + T[2, 2] * Fn[q, 2, 2]
+            m01 = T[0, 0] * Fn[q, 1, 0] + T[0, 1] * Fn[q, 1, 1] + T[0, 2] * Fn[q, 1, 2]
+            m10 = T[1, 0] * Fn[q, 0, 0] + T[1, 1] * Fn[q, 0, 1] + T[1, 2] * Fn[q, 0, 2]
+            m02 = T[0, 0] * Fn[q, 2, 0] + T[0, 1] * Fn[q, 2, 1] + T[0, 2] * Fn[q, 2, 2]
+            m20 = T[2, 0] * Fn[q, 0, 0] + T[2, 1] * Fn[q, 0, 1] + T[2, 2] * Fn[q, 0, 2]
+            m12 = T[1, 0] * Fn[q, 2, 0] + T[1, 1] * Fn[q, 2, 1] + T[1, 2] * Fn[q, 2, 2]
+            m21 = T[2, 0] * Fn[q, 1, 0] + T[2, 1] * Fn[q, 1, 1] + T[2, 2] * Fn[q, 1, 2]
+            C[g, 0], C[g, 1], C[g, 2] = s * m00, s * m11, s * m22
+            C[g, 3], C[g, 4], C[g, 5] = s * (m01 + m10), s * (m02 + m20), s * (m12 + m21)
         for k in range(3):
             for j in range(3):
                 row = flat0 + k * sz + j * sy
@@ -162,14 +185,12 @@ def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
                     if n < 0:
                         continue
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
-                    for e in range(3):
-                        b[e] = Fn[q, 0, e] * gx + Fn[q, 1, e] * gy + Fn[q, 2, e] * gz
+                    xx, yy, zz, xy, xz, yz = gx * gx, gy * gy, gz * gz, gx * gy, gx * gz, gy * gz
                     for g in range(3):
-                        acc = 0.0
-                        for e in range(3):
-                            for f in range(3):
-                                acc += Hq[q, 3 * g + e, 3 * g + f] * b[e] * b[f]
-                        diag[n, g] += s * acc
+                        diag[n, g] += (
+                            C[g, 0] * xx + C[g, 1] * yy + C[g, 2] * zz
+                            + C[g, 3] * xy + C[g, 4] * xz + C[g, 5] * yz
+                        )  # fmt: skip
 
 
 def particle_data(
