@@ -11,7 +11,7 @@ pnetsim uses and in pair-major order (each node pair's d×d block together, the 
 this stop); the particles' stencils of a step (``ParticleStencils``: in 2D their table),
 the gather of F(v) and the scatter of stresses (µs per particle); one Hessian
 accumulation into the COO values; where the case's Newton matrix is matrix-free, the operator's
-set-up per Newton matrix and one product H x.
+set-up per Newton matrix, one product H x and its diagonal.
 """
 
 from __future__ import annotations
@@ -127,8 +127,10 @@ def main(argv: list[str] | None = None) -> int:
         X, Y = sys_.create_vec(), sys_.create_vec()
         X.setRandom()
         product = median_seconds(lambda: op.mult(op.mat, X, Y), args.repeat, warmup=False)
+        diagonal = median_seconds(lambda: op.getDiagonal(op.mat, Y), args.repeat, warmup=False)
         print(f"  operator set-up, per Newton matrix   {prepare * 1e6 / n:8.3f} µs per particle")
         print(f"  operator product H x                 {product * 1e6 / n:8.3f} µs per particle")
+        print(f"  operator diagonal (Jacobi's)         {diagonal * 1e6 / n:8.3f} µs per particle")
     integ.destroy()
     return 0
 
