@@ -15,12 +15,13 @@ O(particles + active nodes) whatever the grid's size; a node without a slot cont
 the velocity ``light`` holds for it (the prescribed velocity of a light node, zero on empty
 ones). Forces go to the slots only: nodes without one are no unknowns. Positions are
 indexed through the ghosted block's global origin and ``block_strides``; every particle's
-stencil lies inside the block. Particles do not move while a step is solved, so ``ParticleStencils``
-keeps what the two maps read for the whole step: in 2D a table of each particle's 9 slots and
-∇w_iq, and the light nodes' part of Σ_i v_i ⊗ ∇w_iq (the Newton operator's products read the
-same table, ``assembly.operator``); in 3D the kernels recompute the weights in every call.
-One compiled kernel per dimension, its loops over the 3^d nodes unrolled (``assembly.stencil``
-gives the same nodes and gradients through per-node arrays, for the Hessian).
+stencil lies inside the block. Particles do not move while a step is solved, so
+``ParticleStencils`` keeps what the two maps read for the whole step: in 2D a table of each
+particle's 9 slots and ∇w_iq, and the light nodes' part of Σ_i v_i ⊗ ∇w_iq (the Newton
+operator's products read the same table, ``assembly.operator``); in 3D the kernels recompute
+the weights in every call. One compiled kernel per dimension, its loops over the 3^d nodes
+unrolled (``assembly.stencil`` gives the same nodes and gradients through per-node arrays,
+for the Hessian).
 """
 
 from __future__ import annotations
