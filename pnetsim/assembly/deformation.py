@@ -76,21 +76,45 @@ def _tabulate_2d(x, inv_dx, origin, strides, node_slot, light, slots, grad, ligh
         light_grad[q, 1, 0], light_grad[q, 1, 1] = l10, l11
 
 
+@nb.njit(cache=True, inline="always")
+def slot_gradient_2d(slots, grad, u, q, g00, g01, g10, g11):
+    """(g00, g01, g10, g11) + Σ_k u[slot_k] ⊗ ∇w_kq (row-major) over particle q's tabulated
+    nodes that have a slot (``ParticleStencils``): the gather of F(v) and of a Newton
+    direction."""
+    for k in range(9):
+        s = slots[q, k]
+        if s < 0:  # no unknown here
+            continue
+        gx, gy = grad[q, k, 0], grad[q, k, 1]
+        u0, u1 = u[s, 0], u[s, 1]
+        g00 += u0 * gx
+        g01 += u0 * gy
+        g10 += u1 * gx
+        g11 += u1 * gy
+    return g00, g01, g10, g11
+
+
+@nb.njit(cache=True, inline="always")
+def add_slot_forces_2d(slots, grad, q, a00, a01, a10, a11, f):
+    """f[slot_k] += A ∇w_kq, A = [[a00, a01], [a10, a11]], over particle q's tabulated nodes
+    that have a slot: the scatter of a stress and of a Newton product (the gather's
+    transpose)."""
+    for k in range(9):
+        s = slots[q, k]
+        if s < 0:  # no unknown: its force is nobody's
+            continue
+        gx, gy = grad[q, k, 0], grad[q, k, 1]
+        f[s, 0] += a00 * gx + a01 * gy
+        f[s, 1] += a10 * gx + a11 * gy
+
+
 @nb.njit(cache=True)
 def _gather_2d(slots, grad, light_grad, u, dt, Fn, F):
     for q in range(slots.shape[0]):
-        g00, g01 = light_grad[q, 0, 0], light_grad[q, 0, 1]
-        g10, g11 = light_grad[q, 1, 0], light_grad[q, 1, 1]
-        for k in range(9):
-            s = slots[q, k]
-            if s < 0:
-                continue
-            gx, gy = grad[q, k, 0], grad[q, k, 1]
-            u0, u1 = u[s, 0], u[s, 1]
-            g00 += u0 * gx
-            g01 += u0 * gy
-            g10 += u1 * gx
-            g11 += u1 * gy
+        g00, g01, g10, g11 = slot_gradient_2d(
+            slots, grad, u, q, light_grad[q, 0, 0], light_grad[q, 0, 1], light_grad[q, 1, 0],
+            light_grad[q, 1, 1],
+        )  # fmt: skip
         for b in range(2):
             f0, f1 = Fn[q, 0, b], Fn[q, 1, b]
             F[q, 0, b] = f0 + dt * (g00 * f0 + g01 * f1)
@@ -134,13 +158,7 @@ def _scatter_2d(slots, grad, P, Fn, vol0, dt, f):
         a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1])
         a10 = s * (P[q, 1, 0] * Fn[q, 0, 0] + P[q, 1, 1] * Fn[q, 0, 1])
         a11 = s * (P[q, 1, 0] * Fn[q, 1, 0] + P[q, 1, 1] * Fn[q, 1, 1])
-        for k in range(9):
-            sl = slots[q, k]
-            if sl < 0:  # no unknown: its force is nobody's
-                continue
-            gx, gy = grad[q, k, 0], grad[q, k, 1]
-            f[sl, 0] += a00 * gx + a01 * gy
-            f[sl, 1] += a10 * gx + a11 * gy
+        add_slot_forces_2d(slots, grad, q, a00, a01, a10, a11, f)
 
 
 @nb.njit(cache=True)

@@ -26,7 +26,12 @@ import numba as nb
 import numpy as np
 from petsc4py import PETSc
 
-from pnetsim.assembly.deformation import ParticleStencils, base_node_3d
+from pnetsim.assembly.deformation import (
+    ParticleStencils,
+    add_slot_forces_2d,
+    base_node_3d,
+    slot_gradient_2d,
+)
 from pnetsim.grid import Grid
 
 
@@ -64,29 +69,13 @@ def _prepare_2d(Hq, Fn, vol0, dt, slots, grad, C, diag):
 @nb.njit(cache=True)
 def _apply_2d(slots, grad, C, u, f):
     for q in range(slots.shape[0]):
-        g0 = g1 = g2 = g3 = 0.0  # Σ_k u_k ⊗ ∇w_kq, row-major
-        for k in range(9):
-            n = slots[q, k]
-            if n < 0:  # no unknown: the direction is zero there
-                continue
-            gx, gy = grad[q, k, 0], grad[q, k, 1]
-            u0, u1 = u[n, 0], u[n, 1]
-            g0 += u0 * gx
-            g1 += u0 * gy
-            g2 += u1 * gx
-            g3 += u1 * gy
+        g0, g1, g2, g3 = slot_gradient_2d(slots, grad, u, q, 0.0, 0.0, 0.0, 0.0)
         # C_q times it, in scalars rather than small work arrays
         p0 = C[q, 0, 0] * g0 + C[q, 0, 1] * g1 + C[q, 0, 2] * g2 + C[q, 0, 3] * g3
         p1 = C[q, 1, 0] * g0 + C[q, 1, 1] * g1 + C[q, 1, 2] * g2 + C[q, 1, 3] * g3
         p2 = C[q, 2, 0] * g0 + C[q, 2, 1] * g1 + C[q, 2, 2] * g2 + C[q, 2, 3] * g3
         p3 = C[q, 3, 0] * g0 + C[q, 3, 1] * g1 + C[q, 3, 2] * g2 + C[q, 3, 3] * g3
-        for k in range(9):
-            n = slots[q, k]
-            if n < 0:
-                continue
-            gx, gy = grad[q, k, 0], grad[q, k, 1]
-            f[n, 0] += p0 * gx + p1 * gy
-            f[n, 1] += p2 * gx + p3 * gy
+        add_slot_forces_2d(slots, grad, q, p0, p1, p2, p3, f)
 
 
 @nb.njit(cache=True)
