@@ -10,10 +10,11 @@ dominates (implicit CFL number c Δt / Δx of a few), preconditioned by the diag
 
     diag(H)_{iγ} = m_i + Δt² Σ_q V⁰_q Σ_{βε} A^q_{γβ, γε} b_{iqβ} b_{iqε},   b_iq = (F^n_q)ᵀ ∇w_iq.
 
-In 2D the products read the step's stencil table (each particle's slots and ∇w_iq,
-``deformation.ParticleStencils``) and, per Newton matrix, C_q = Δt² V⁰_q Mᵀ A_q M, A_q in ∇v's
-coordinates (M: ΔF = Δt ∇v F^n_q), with the diagonal from the same pass (``particle_data``); in
-3D the stencil is recomputed in every product, which measured faster there.
+The products read, per Newton matrix, C_q = Δt² V⁰_q Mᵀ A_q M, A_q in ∇v's coordinates
+(M: ΔF = Δt ∇v F^n_q; ``particle_data``): in 3D its upper triangle, 45 of 81 entries. In 2D
+they also read the step's stencil table (each particle's slots and ∇w_iq,
+``deformation.ParticleStencils``), with the diagonal from the same pass; in 3D the stencil is
+recomputed in every product, which measured faster there.
 
 Constrained components are identity rows and columns, as in the assembled matrix
 (``hessian.constrain_values``). ``HessianOperator`` is the context of a petsc4py Python matrix
@@ -78,16 +79,45 @@ def _apply_2d(slots, grad, C, u, f):
         add_slot_forces_2d(slots, grad, q, p0, p1, p2, p3, f)
 
 
+@nb.njit(cache=True, inline="always")
+def _packed(r, c):
+    """Index of C[r, c], r ≤ c, in the row-major upper triangle of a 9×9 matrix (45 entries)."""
+    return 9 * r - (r * (r - 1)) // 2 + (c - r)
+
+
 @nb.njit(cache=True)
-def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
+def _prepare_3d(Hq, Fn, vol0, dt, S):
+    """S_q ← the upper triangle of C_q = Δt² V⁰_q Mᵀ A_q M (``_prepare_2d``'s block, 9×9):
+    C_q[(a c), (a' c')] = Δt² V⁰_q (F^n A_{aa'} F^nᵀ)[c, c'], from A_q's upper blocks (A_q is
+    symmetric)."""
+    T = np.empty((3, 3))
+    for q in range(Hq.shape[0]):
+        s = dt * dt * vol0[q]
+        for a in range(3):
+            for e in range(a, 3):  # the (a, e) 3×3 block: Fⁿ A_ae Fⁿᵀ
+                for c in range(3):
+                    for b2 in range(3):
+                        acc = 0.0
+                        for b in range(3):
+                            acc += Fn[q, c, b] * Hq[q, 3 * a + b, 3 * e + b2]
+                        T[c, b2] = acc
+                for c in range(3):
+                    r = 3 * a + c
+                    for c2 in range(c if e == a else 0, 3):
+                        S[q, _packed(r, 3 * e + c2)] = s * (
+                            T[c, 0] * Fn[q, c2, 0] + T[c, 1] * Fn[q, c2, 1] + T[c, 2] * Fn[q, c2, 2]
+                        )
+
+
+@nb.njit(cache=True)
+def _apply_3d(S, x, inv_dx, origin, strides, node_slot, u, f):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    G, A = np.empty((3, 3)), np.empty((3, 3))
-    dF, dP = np.empty(9), np.empty(9)
+    g, p = np.empty(9), np.empty(9)  # Σ_i u_i ⊗ ∇w_iq (row-major) and C_q times it
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
-        G[:] = 0.0
+        g[:] = 0.0
         for k in range(3):
             for j in range(3):
                 row = flat0 + k * sz + j * sy
@@ -99,27 +129,21 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
                     for a in range(3):
                         ua = u[n, a]
-                        G[a, 0] += ua * gx
-                        G[a, 1] += ua * gy
-                        G[a, 2] += ua * gz
-        for a in range(3):
-            for b in range(3):
-                dF[3 * a + b] = dt * (
-                    G[a, 0] * Fn[q, 0, b] + G[a, 1] * Fn[q, 1, b] + G[a, 2] * Fn[q, 2, b]
-                )
-        for r in range(9):
-            acc = 0.0
-            for c in range(9):
-                acc += Hq[q, r, c] * dF[c]
-            dP[r] = acc
-        s = dt * vol0[q]
-        for a in range(3):
-            for b in range(3):
-                A[a, b] = s * (
-                    dP[3 * a] * Fn[q, b, 0]
-                    + dP[3 * a + 1] * Fn[q, b, 1]
-                    + dP[3 * a + 2] * Fn[q, b, 2]
-                )
+                        g[3 * a] += ua * gx
+                        g[3 * a + 1] += ua * gy
+                        g[3 * a + 2] += ua * gz
+        p[:] = 0.0
+        m = 0
+        for r in range(9):  # p = C_q g from the upper triangle, row by row
+            gr = g[r]
+            acc = p[r] + S[q, m] * gr
+            m += 1
+            for c in range(r + 1, 9):
+                s = S[q, m]
+                m += 1
+                acc += s * g[c]
+                p[c] += s * gr
+            p[r] = acc
         for k in range(3):
             for j in range(3):
                 row = flat0 + k * sz + j * sy
@@ -130,41 +154,24 @@ def _apply_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, u, f):
                         continue
                     gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
                     for a in range(3):
-                        f[n, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
+                        f[n, a] += p[3 * a] * gx + p[3 * a + 1] * gy + p[3 * a + 2] * gz
 
 
 @nb.njit(cache=True)
-def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
-    """diag H's particle part: per component γ, ∇w_iqᵀ C_γ ∇w_iq with C_γ = Δt² V⁰_q F^n_q
-    A^q_{γ·,γ·} (F^n_q)ᵀ, A_q's γ-th diagonal 3×3 block carried to ∇w once per particle rather
-    than b_iq = (F^n_q)ᵀ ∇w_iq formed at each of the 27 nodes (half the time:
-    bench/README.md, "The 3D Jacobi diagonal")."""
+def _diagonal_3d(S, x, inv_dx, origin, strides, node_slot, diag):
+    """diag H's particle part: per component γ, ∇w_iqᵀ C_γγ ∇w_iq with C_γγ the γ-th diagonal
+    3×3 block of C_q (``_prepare_3d``)."""
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    T = np.empty((3, 3))
     C = np.empty((3, 6))  # per γ: c00, c11, c22, c01 + c10, c02 + c20, c12 + c21
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
-        s = dt * dt * vol0[q]
         for g in range(3):
-            for a in range(3):  # T = Fⁿ A_γγ
-                for e in range(3):
-                    acc = 0.0
-                    for b in range(3):
-                        acc += Fn[q, a, b] * Hq[q, 3 * g + b, 3 * g + e]
-                    T[a, e] = acc
-            m00 = T[0, 0] * Fn[q, 0, 0] + T[0, 1] * Fn[q, 0, 1] + T[0, 2] * Fn[q, 0, 2]
-            m11 = T[1, 0] * Fn[q, 1, 0] + T[1, 1] * Fn[q, 1, 1] + T[1, 2] * Fn[q, 1, 2]
-            m22 = T[2, 0] * Fn[q, 2, 0] + T[2, 1] * Fn[q, 2, 1] + T[2, 2] * Fn[q, 2, 2]
-            m01 = T[0, 0] * Fn[q, 1, 0] + T[0, 1] * Fn[q, 1, 1] + T[0, 2] * Fn[q, 1, 2]
-            m10 = T[1, 0] * Fn[q, 0, 0] + T[1, 1] * Fn[q, 0, 1] + T[1, 2] * Fn[q, 0, 2]
-            m02 = T[0, 0] * Fn[q, 2, 0] + T[0, 1] * Fn[q, 2, 1] + T[0, 2] * Fn[q, 2, 2]
-            m20 = T[2, 0] * Fn[q, 0, 0] + T[2, 1] * Fn[q, 0, 1] + T[2, 2] * Fn[q, 0, 2]
-            m12 = T[1, 0] * Fn[q, 2, 0] + T[1, 1] * Fn[q, 2, 1] + T[1, 2] * Fn[q, 2, 2]
-            m21 = T[2, 0] * Fn[q, 1, 0] + T[2, 1] * Fn[q, 1, 1] + T[2, 2] * Fn[q, 1, 2]
-            C[g, 0], C[g, 1], C[g, 2] = s * m00, s * m11, s * m22
-            C[g, 3], C[g, 4], C[g, 5] = s * (m01 + m10), s * (m02 + m20), s * (m12 + m21)
+            r = 3 * g
+            C[g, 0], C[g, 1] = S[q, _packed(r, r)], S[q, _packed(r + 1, r + 1)]
+            C[g, 2], C[g, 3] = S[q, _packed(r + 2, r + 2)], 2.0 * S[q, _packed(r, r + 1)]
+            C[g, 4], C[g, 5] = 2.0 * S[q, _packed(r, r + 2)], 2.0 * S[q, _packed(r + 1, r + 2)]
         for k in range(3):
             for j in range(3):
                 row = flat0 + k * sz + j * sy
@@ -185,16 +192,17 @@ def _diagonal_3d(Hq, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, diag):
 def particle_data(
     Hq, Fn, vol0, dt, stencils: ParticleStencils, n_slots: int, reuse: tuple | None = None
 ) -> tuple:
-    """What the products read per particle, prepared once per Newton matrix. 2D: the step's
-    stencil table (each particle's 9 slots and ∇w_iq, ``stencils``), C_q = Δt² V⁰_q Mᵀ A_q M in
-    ∇v's coordinates (``_prepare_2d``), so a product reads them instead of recomputing the
-    weights (``bench/assembly_bench.py``), and diag H's particle part on the ``n_slots``
-    slots, accumulated in the same pass; C is written into that of ``reuse`` (an earlier
-    result) where the particle count is the same. 3D: the inputs as they are: there the
-    27-node stencil's 0.8 kB per particle made products slower than recomputing it."""
-    st = stencils
+    """What the products read per particle, prepared once per Newton matrix: C_q = Δt² V⁰_q
+    Mᵀ A_q M in ∇v's coordinates, so that a product needs neither F^n nor A_q
+    (``bench/assembly_bench.py``). 2D: C_q in full (``_prepare_2d``), the step's stencil
+    table (each particle's 9 slots and ∇w_iq, ``stencils``), which the products read instead
+    of recomputing the weights, and diag H's particle part on the ``n_slots`` slots,
+    accumulated in the same pass. 3D: C_q's upper triangle (``_prepare_3d``) and the
+    stencil's inputs: there the 27-node table's 0.8 kB per particle made products slower than
+    recomputing the weights. C is written into that of ``reuse`` (an earlier result) where
+    the particle count is the same."""
+    st, n = stencils, Fn.shape[0]
     if st.dim == 2:
-        n = Fn.shape[0]
         if reuse is not None and len(reuse) == 4 and reuse[2].shape[0] == n:
             C = reuse[2]
         else:
@@ -202,7 +210,12 @@ def particle_data(
         diag = np.zeros((n_slots, 2))
         _prepare_2d(Hq, Fn, vol0, dt, st.slots, st.grad, C, diag)
         return st.slots, st.grad, C, diag
-    return Hq, Fn, vol0, dt, st.x, st.inv_dx, st.origin, st.strides, st.node_slot
+    if reuse is not None and len(reuse) == 6 and reuse[0].shape[0] == n:
+        S = reuse[0]
+    else:
+        S = np.empty((n, 45))
+    _prepare_3d(Hq, Fn, vol0, dt, S)
+    return S, st.x, st.inv_dx, st.origin, st.strides, st.node_slot
 
 
 def apply_hessian(data: tuple, u, f) -> None:
