@@ -206,7 +206,7 @@ def neo_hookean_tau_row(F, q, out, mu, lam, borden):
 
 @njit(cache=True)
 def _neo_hookean_energy_piola_2d(F, psi, P, mu, lam, borden):
-    """``_neo_hookean_energy_piola`` in 2D, written out (the generic-d loop ran 2D 3–5× slower:
+    """``_neo_hookean_energy_piola_3d`` in 2D, through τ (a generic-d loop ran 2D 3–5× slower:
     bench/hessian_bench.py)."""
     kappa = 2.0 / 3.0 * mu + lam
     for q in range(F.shape[0]):
@@ -223,29 +223,48 @@ def _neo_hookean_energy_piola_2d(F, psi, P, mu, lam, borden):
 
 
 @njit(cache=True)
-def _neo_hookean_energy_piola(F, psi, P, mu, lam, borden):
-    """psi[q] ← ψ(F[q]), P[q] ← τ F⁻ᵀ of ``NeoHookean`` (``NeoHookeanBorden`` if ``borden``)."""
-    d = F.shape[1]
+def _neo_hookean_energy_piola_3d(F, psi, P, mu, lam, borden):
+    """psi[q] ← ψ(F[q]), P[q] ← τ F⁻ᵀ of ``NeoHookean`` (``NeoHookeanBorden`` if ``borden``) in
+    3D, as P = s F + t F⁻ᵀ (b F⁻ᵀ = F): s = μ, t = λ log J_c − μ, or (Borden) s = μ J_c^{-2/3},
+    t = (κ/2)(J_c² − 1) − s tr b / 3; F⁻ᵀ = cof F / det F, and P = 0 where det F = 0, as
+    ``piola_row``. Written out: τ and its product with cof F took twice the time
+    (bench/hessian_bench.py)."""
     kappa = 2.0 / 3.0 * mu + lam
     for q in range(F.shape[0]):
-        jc = max(det_row(F, q, d), J_MIN)
-        trc = 0.0
-        for i in range(d):
-            for j in range(d):
-                trc += F[q, i, j] * F[q, i, j]
+        f00, f01, f02 = F[q, 0, 0], F[q, 0, 1], F[q, 0, 2]
+        f10, f11, f12 = F[q, 1, 0], F[q, 1, 1], F[q, 1, 2]
+        f20, f21, f22 = F[q, 2, 0], F[q, 2, 1], F[q, 2, 2]
+        c00, c01, c02 = f11 * f22 - f12 * f21, f12 * f20 - f10 * f22, f10 * f21 - f11 * f20
+        c10, c11, c12 = f21 * f02 - f22 * f01, f22 * f00 - f20 * f02, f20 * f01 - f21 * f00
+        c20, c21, c22 = f01 * f12 - f02 * f11, f02 * f10 - f00 * f12, f00 * f11 - f01 * f10
+        det = f00 * c00 + f01 * c01 + f02 * c02
+        jc = max(det, J_MIN)
         logj = math.log(jc)
+        trc = (
+            f00 * f00 + f01 * f01 + f02 * f02 + f10 * f10 + f11 * f11 + f12 * f12
+            + f20 * f20 + f21 * f21 + f22 * f22
+        )  # fmt: skip
         if borden:
-            dev = 0.5 * mu * (jc ** (-2.0 / d) * trc - d)
-            psi[q] = dev + 0.5 * kappa * (0.5 * (jc * jc - 1.0) - logj)
+            j23 = math.exp(-2.0 / 3.0 * logj)
+            psi[q] = 0.5 * mu * (j23 * trc - 3.0) + 0.5 * kappa * (0.5 * (jc * jc - 1.0) - logj)
+            s = mu * j23
+            t = 0.5 * kappa * (jc * jc - 1.0) - s * trc / 3.0
         else:
-            psi[q] = 0.5 * mu * (trc - d) - mu * logj + 0.5 * lam * logj * logj
-        neo_hookean_tau_row(F, q, P, mu, lam, borden)
-        piola_row(P, F, q, P)
+            psi[q] = 0.5 * mu * (trc - 3.0) - mu * logj + 0.5 * lam * logj * logj
+            s = mu
+            t = lam * logj - mu
+        if det == 0.0:
+            s = t = 0.0
+        else:
+            t /= det
+        P[q, 0, 0], P[q, 0, 1], P[q, 0, 2] = s * f00 + t * c00, s * f01 + t * c01, s * f02 + t * c02
+        P[q, 1, 0], P[q, 1, 1], P[q, 1, 2] = s * f10 + t * c10, s * f11 + t * c11, s * f12 + t * c12
+        P[q, 2, 0], P[q, 2, 1], P[q, 2, 2] = s * f20 + t * c20, s * f21 + t * c21, s * f22 + t * c22
 
 
 #: The (2D, 3D) kernels ``kernel(F, psi, P, μ, λ, ...)`` of each model's ``energy_and_stress``.
 _HENCKY_ENERGY_PIOLA = (_hencky_energy_piola_2d, _hencky_energy_piola_3d)
-_NEO_HOOKEAN_ENERGY_PIOLA = (_neo_hookean_energy_piola_2d, _neo_hookean_energy_piola)
+_NEO_HOOKEAN_ENERGY_PIOLA = (_neo_hookean_energy_piola_2d, _neo_hookean_energy_piola_3d)
 
 
 # --------------------------------------------------------------------------- models
