@@ -23,13 +23,13 @@ error above a material's yield strain (its result is then not faithful: runs/exp
 metal2d_stiff) gets the warning printed under the table.
 Extra cases: ``sand2d_coarse`` and ``sand2d_fine`` (Δx doubled and halved, 10 steps: KSP
 iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the
-2-rank speedup),
-``snow2d_impact`` (100 steps: the ball's impact and compaction, which the default 40 steps
-of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx × 0.8 and × ½:
-memory against particle count,
-``bench/implicit_memory.py``), ``snow3d``, ``metal3d``, ``metal2d`` (``runs/metal2d.toml``,
-E = 1e7, at Δt = 1e-3) and ``metal2d_e3``/``metal2d_e10`` (its E and yield stress × 3 and × 10:
-c Δt / Δx 51 and 94, around the end of the 2D matrix-free default), ``metal3d_e10`` and
+2-rank speedup), ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the
+default 40 steps of flight and landing leave out), ``sand3d_medium``/``sand3d_fine`` (Δx ×
+0.8 and × ½: memory against particle count, ``bench/implicit_memory.py``), ``snow3d``,
+``snow3d_impact`` (50 steps: the snowball's flight, impact and compaction, where the F₀ and
+CG iterations per step grow), ``metal3d``, ``metal2d`` (``runs/metal2d.toml``, E = 1e7, at
+Δt = 1e-3) and ``metal2d_e3``/``metal2d_e10`` (its E and yield stress × 3 and × 10: c Δt / Δx
+51 and 94, around the end of the 2D matrix-free default), ``metal3d_e10`` and
 ``metal3d_e100`` (metal3d's × 10 and × 100: 29 and 93, the 3D one). The JSON record also has
 the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
@@ -97,6 +97,7 @@ SCENES = {
     "sand3d_medium": BenchCase("runs/sand3d.toml", 1e-3, 2, 5, dx_factor=0.8),
     "sand3d_fine": BenchCase("runs/sand3d.toml", 1e-3, 2, 5, dx_factor=0.5),
     "snow3d": BenchCase("runs/snow3d.toml", 1e-3, 5, 20),
+    "snow3d_impact": BenchCase("runs/snow3d.toml", 1e-3, 50, 20),
     "metal3d": BenchCase("runs/metal3d.toml", 1e-3, 5, 20),
     "metal3d_e10": BenchCase("runs/metal3d.toml", 1e-3, 4, 10, stiffness=10.0),
     "metal3d_e100": BenchCase("runs/metal3d.toml", 1e-3, 4, 10, stiffness=100.0),
