@@ -288,6 +288,7 @@ def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
             "-npc_snes_type: a nonlinear",
         ),
         (SceneError, {"snes_fd": ""}, "-snes_fd: pnetsim sets its own Newton matrix"),
+        (SceneError, {"snes_type": "aspin"}, "-snes_type: aspin solves on subdomains"),
         (
             SceneError,
             {"snes_mf": "", "pc_type": "jacobi"},

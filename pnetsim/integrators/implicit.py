@@ -109,6 +109,23 @@ MATRIX_FREE_NORM = PETSc.KSP.NormType.NATURAL
 #: metal's condensed energy under ``-snes_type newtontr`` "converged" in one iteration per step
 #: while the ball fell through the bar (runs/experiments/README.md, "metal2d_stiff"). Refused.
 TRUST_REGION_TYPES = ("newtontr", "newtontrdc")
+#: SNES types refused before any output, for what each needs that pnetsim's SNES has not (each
+#: stopped at the first step with PETSc's own message, on snow2d).
+UNSUPPORTED_SNES_TYPES = {
+    "fas": "builds a hierarchy of SNESes with matrices of its own, which pnetsim cannot fill",
+    "nasm": "solves on subdomains of the SNES's DM, and pnetsim's SNES has no DM to split",
+    "aspin": "solves on subdomains of the SNES's DM, and pnetsim's SNES has no DM to split",
+    "patch": "solves on patches of a DMPlex mesh, and pnetsim's grid is a DMDA",
+    "shell": "runs a solve routine set in code (SNESShellSetSolve), which pnetsim does not set",
+    "newtonal": "continues a load parameter along an arc length, and pnetsim's energy has none",
+    "vinewtonssls": (
+        "is a semismooth method for bound constraints, which pnetsim does not set: its line "
+        "search reduces ‖∇E‖, not the energy, and failed on an elastic drop"
+    ),
+}
+#: SNES types that need the assembled Newton matrix: refused matrix-free (``ngs`` colours it;
+#: it ran on snow2d and an elastic drop with ``-pnetsim_matrix_free false``).
+ASSEMBLED_SNES_TYPES = ("ngs",)
 #: PETSc's initial-guess option of a KSP (``-ksp_guess_type fischer|pod``): its saved vectors
 #: keep the size of the first system, and the active DOFs change in number as bodies move
 #: (PETSc 3.26 stops with "Incompatible vector local lengths" at the next solve; measured
@@ -298,6 +315,8 @@ class ImplicitIntegrator(ParticleGridStages):
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
             _default_options("", GAMG_DEFAULTS)
         self.potential.lag_per_step = option_bool(LAG_OPTION, self.relaxed)
+        # before setFromOptions: some types (aspin) fail there with PETSc's own message
+        self._check_snes_type(opts.getString("snes_type", PETSc.SNES.Type.NEWTONLS), opts)
         configure(
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
@@ -319,9 +338,9 @@ class ImplicitIntegrator(ParticleGridStages):
     def _check_solver_options(self, snes: PETSc.SNES, opts: PETSc.Options) -> None:
         """Refuse, before any output, the solver options the implicit step cannot honour: a
         preconditioner that needs the matrix a matrix-free solve leaves out, a KSP initial
-        guess (its vectors keep the system's first size), a trust-region SNES (its truncated
-        steps would pass pnetsim's step test), and the Newton-matrix options
-        (``_check_newton_matrix_options``)."""
+        guess (its vectors keep the system's first size), and the Newton-matrix options
+        (``_check_newton_matrix_options``). The SNES type was checked before PETSc read the
+        options (``_check_snes_type``)."""
         ksp = snes.getKSP()
         self._check_newton_matrix_options(snes, opts)
         if self.matrix_free and ksp.getPC().getType() not in MATRIX_FREE_PCS:
@@ -342,12 +361,40 @@ class ImplicitIntegrator(ParticleGridStages):
                     "would stop at the next solve. Leave it out (Newton already starts from "
                     "the previous acceleration)",
                 )
-        if snes.getType() in TRUST_REGION_TYPES:
+
+    def _check_snes_type(self, snes_type: str, opts: PETSc.Options) -> None:
+        """Refuse, before any output, a SNES type the implicit step cannot run: a trust region
+        (its truncated steps would pass pnetsim's step test), the types of
+        ``UNSUPPORTED_SNES_TYPES``, ``composite`` and ``python`` without the sub-solvers or
+        class they run, and ``ASSEMBLED_SNES_TYPES`` on a matrix-free Newton matrix."""
+        use = "use newtonls (the default, with the energy line search) or qn"
+        if snes_type in TRUST_REGION_TYPES:
             raise SceneError(
                 "-snes_type",
-                f"{snes.getType()} truncates Newton steps to its trust region, and pnetsim's "
+                f"{snes_type} truncates Newton steps to its trust region, and pnetsim's "
                 f"convergence test measures the step (a step cut short would pass for a "
-                f"converged one); use newtonls (the default, with the energy line search) or qn",
+                f"converged one); {use}",
+            )
+        if snes_type in UNSUPPORTED_SNES_TYPES:
+            raise SceneError(
+                "-snes_type", f"{snes_type} {UNSUPPORTED_SNES_TYPES[snes_type]}; {use}"
+            )
+        for kind, option in (
+            ("composite", "snes_composite_sneses"),
+            ("python", "snes_python_type"),
+        ):
+            if snes_type == kind and not opts.hasName(option):
+                raise SceneError(
+                    "-snes_type",
+                    f"{kind} runs the solvers that -{option} names, and none is named; {use}",
+                )
+        if self.matrix_free and snes_type in ASSEMBLED_SNES_TYPES:
+            raise SceneError(
+                "-snes_type",
+                f"{snes_type} needs the assembled Newton matrix, which -{MATRIX_FREE_OPTION} "
+                f"(default where the implicit CFL number is at most "
+                f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves "
+                f"out: add -{MATRIX_FREE_OPTION} false, or {use}",
             )
 
     @staticmethod

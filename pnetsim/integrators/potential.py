@@ -180,9 +180,9 @@ class IncrementalPotential:
         if P.handle not in ours:
             raise OptionsError(
                 f"the Newton matrix callback was handed a {P.getType()} matrix pnetsim did not "
-                f"create (a nonlinear preconditioner or multilevel SNES, such as -npc_snes_type "
-                f"or -snes_type fas, makes its own): pnetsim fills only the matrices it hands "
-                f"SNES; solve with newtonls or qn"
+                f"create (a SNES that PETSc builds around pnetsim's, such as fas among "
+                f"-snes_composite_sneses, makes its own): pnetsim fills only the matrices it "
+                f"hands SNES; solve with newtonls or qn"
             )
 
     # ------------------------------------------------------------------------ kinematics

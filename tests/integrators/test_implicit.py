@@ -407,10 +407,59 @@ def test_a_nonlinear_preconditioner_is_refused():
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
+@pytest.mark.parametrize(
+    ("options", "refused"),
+    [
+        ({"snes_type": "fas"}, "fas builds a hierarchy"),
+        ({"snes_type": "nasm"}, "nasm solves on subdomains"),
+        ({"snes_type": "aspin"}, "aspin solves on subdomains"),
+        ({"snes_type": "patch"}, "patch solves on patches of a DMPlex"),
+        ({"snes_type": "shell"}, "shell runs a solve routine set in code"),
+        ({"snes_type": "newtonal"}, "newtonal continues a load parameter"),
+        ({"snes_type": "composite"}, "composite runs the solvers that -snes_composite_sneses"),
+        ({"snes_type": "python"}, "python runs the solvers that -snes_python_type"),
+        (
+            {"snes_type": "ngs", "pnetsim_matrix_free": "true"},
+            "ngs needs the assembled Newton matrix.*-pnetsim_matrix_free false",
+        ),
+        ({"snes_type": "vinewtonssls"}, "vinewtonssls is a semismooth method"),
+    ],
+)
+def test_a_snes_type_the_step_cannot_run_is_refused_before_any_output(options, refused, tmp_path):
+    """Each stopped at the first step with PETSc's own message (after frame 0 was written)."""
+    with petsc_options(**options):
+        with pytest.raises(SceneError, match=rf"-snes_type: {refused}.*use newtonls"):
+            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        out = tmp_path / "run"
+        with pytest.raises(SceneError, match="-snes_type"):
+            Simulation(scene_from_dict(_drop(dt=5e-3)), out, comm=MPI.COMM_SELF)
+        assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"snes_type": "composite", "snes_composite_sneses": "newtonls,ngmres"},
+        {"snes_type": "ngs", "pnetsim_matrix_free": "false"},
+    ],
+)
+def test_a_snes_type_given_what_it_needs_runs(options):
+    """The refusals above are conditional: composite with its sub-solvers, and the types that
+    need the assembled matrix with it, take their steps."""
+    with petsc_options(**options):
+        scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+        for _ in range(2):
+            imp.step(scene.integrator.dt)
+        assert np.all(np.isfinite(imp.particles.x))
+        assert imp.snes.getType() == options["snes_type"]
+        imp.destroy()
+
+
 def test_a_matrix_pnetsim_did_not_make_stops_the_step_naming_it():
-    """A SNES PETSc builds around pnetsim's (FAS's levels) hands the Newton matrix callback a
-    matrix of its own: the step stops naming that, not an AttributeError deep in assembly."""
-    with petsc_options(snes_type="fas"):
+    """A SNES PETSc builds around pnetsim's (FAS's levels, here a composite's member) hands the
+    Newton matrix callback a matrix of its own: the step stops naming that, not an
+    AttributeError deep in assembly."""
+    with petsc_options(snes_type="composite", snes_composite_sneses="fas"):
         scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
         with pytest.raises(SimulationError, match=r"step 1: .*matrix pnetsim did not create"):
             imp.step(scene.integrator.dt)
