@@ -321,6 +321,8 @@ class ImplicitIntegrator(ParticleGridStages):
             snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
         )
         self._check_solver_options(snes, opts)
+        #: ``-snes_mf``: PETSc's finite-difference operator is the only matrix (no robust retry)
+        self._fd_operator_only = opts.getBool("snes_mf", False)
         if self.matrix_free and ksp.getType() == PETSc.KSP.Type.CG:
             # after setFromOptions: only CG has this norm, and -ksp_type may have changed it
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
@@ -488,9 +490,11 @@ class ImplicitIntegrator(ParticleGridStages):
 
         A failed linear solve (e.g. GAMG's Chebyshev smoother found indefinite on a stiff,
         freshly contacting system) is retried once with the robust linear solver; a
-        matrix-free solve assembles the matrix for it (CG keeps the operator)."""
+        matrix-free solve assembles the matrix for it (CG keeps the operator). Under
+        ``-snes_mf`` there is no matrix for its GAMG (PETSc would fail on the
+        finite-difference operator), so the step fails to the Δt cutback at once."""
         reason = self._snes_solve()
-        if reason == _R.DIVERGED_LINEAR_SOLVE:
+        if reason == _R.DIVERGED_LINEAR_SOLVE and not self._fd_operator_only:
             # Its smoother defaults enter the database only now: GAMG reads them at PCSetUp,
             # and defaults nobody reads would be reported as unused options at exit.
             _default_options(ROBUST_PREFIX, GAMG_SMOOTHER)
@@ -508,7 +512,9 @@ class ImplicitIntegrator(ParticleGridStages):
             self.stats["robust_solves"] += 1
         if reason < 0:
             why = f"SNES {REASONS.get(reason, reason)}"
-            if reason == _R.DIVERGED_LINEAR_SOLVE:  # say how the robust linear solve failed
+            if reason == _R.DIVERGED_LINEAR_SOLVE and self._fd_operator_only:
+                why += " (no robust retry under -snes_mf: it leaves no matrix to precondition)"
+            elif reason == _R.DIVERGED_LINEAR_SOLVE:  # say how the robust linear solve failed
                 ksp = self._robust_ksp
                 kr = ksp.getConvergedReason()
                 why += f" (robust CG + GAMG: KSP {KSP_REASONS.get(kr, kr)}"

@@ -489,6 +489,35 @@ def test_snes_mf_runs_unpreconditioned_and_refuses_a_preconditioner_that_needs_a
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
+def test_snes_mf_fails_a_linear_solve_to_the_cutback_without_the_robust_retry(capsys):
+    """The robust retry's GAMG needs a matrix, and under -snes_mf PETSc's finite-difference
+    operator is the only one (PETSc stopped with "No method getinfo for Mat of type mffd"):
+    a failed linear solve goes to the step's retries, saying why there was no robust one."""
+    from petsc4py import PETSc
+
+    with petsc_options(snes_mf=""):
+        scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
+    solve = imp._snes_solve
+    state = {"fail": True}
+
+    def failing_once() -> int:  # every first solve of a minimization reports a linear failure
+        if state["fail"]:
+            state["fail"] = False
+            return PETSc.SNES.ConvergedReason.DIVERGED_LINEAR_SOLVE
+        state["fail"] = True
+        return solve()
+
+    imp._snes_solve = failing_once
+    for _ in range(2):
+        imp.step(scene.integrator.dt)
+    assert imp.stats["robust_solves"] == 0 and imp.stats["inertial_retries"] == 2
+    assert imp.snes.getJacobian()[0].getType() == "mffd"
+    assert imp.snes.getKSP().getPC().getType() == "none"
+    err = capsys.readouterr().err
+    assert "no robust retry under -snes_mf" in err and "retrying from v*" in err
+    imp.destroy()
+
+
 @pytest.mark.parametrize("option", ["ksp_guess_type", "robust_ksp_guess_type"])
 def test_a_ksp_initial_guess_is_refused_before_any_output(option, tmp_path):
     """PETSc's KSPGuess keeps vectors of the first system's size, which the active DOFs change
