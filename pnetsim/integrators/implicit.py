@@ -381,14 +381,14 @@ class ImplicitIntegrator(ParticleGridStages):
             raise SceneError(
                 "-snes_type", f"{snes_type} {UNSUPPORTED_SNES_TYPES[snes_type]}; {use}"
             )
-        for kind, option in (
-            ("composite", "snes_composite_sneses"),
-            ("python", "snes_python_type"),
+        for kind, what, option in (
+            ("composite", "solvers", "snes_composite_sneses"),
+            ("python", "class", "snes_python_type"),
         ):
             if snes_type == kind and not opts.hasName(option):
                 raise SceneError(
                     "-snes_type",
-                    f"{kind} runs the solvers that -{option} names, and none is named; {use}",
+                    f"{kind} runs the {what} that -{option} names, and none is named; {use}",
                 )
         if self.matrix_free and snes_type in ASSEMBLED_SNES_TYPES:
             raise SceneError(

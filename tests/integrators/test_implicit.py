@@ -417,7 +417,7 @@ def test_a_nonlinear_preconditioner_is_refused():
         ({"snes_type": "shell"}, "shell runs a solve routine set in code"),
         ({"snes_type": "newtonal"}, "newtonal continues a load parameter"),
         ({"snes_type": "composite"}, "composite runs the solvers that -snes_composite_sneses"),
-        ({"snes_type": "python"}, "python runs the solvers that -snes_python_type"),
+        ({"snes_type": "python"}, "python runs the class that -snes_python_type"),
         (
             {"snes_type": "ngs", "pnetsim_matrix_free": "true"},
             "ngs needs the assembled Newton matrix.*-pnetsim_matrix_free false",
