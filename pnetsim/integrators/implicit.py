@@ -104,14 +104,20 @@ MATRIX_FREE_PCS = ("jacobi", "none")
 #: preconditioned norm: metal2d_stiff's F₀ loop took 12.0 iterations per step on the natural
 #: one against 7.2.
 MATRIX_FREE_NORM = PETSc.KSP.NormType.NATURAL
-#: SNES types whose step a trust region truncates: the velocity criterion (the Newton step's
-#: size) would take a step cut short by the radius for a converged one. Measured: the stiff
-#: metal's condensed energy under ``-snes_type newtontr`` "converged" in one iteration per step
-#: while the ball fell through the bar (runs/experiments/README.md, "metal2d_stiff"). Refused.
-TRUST_REGION_TYPES = ("newtontr", "newtontrdc")
-#: SNES types refused before any output, for what each needs that pnetsim's SNES has not (each
-#: stopped at the first step with PETSc's own message, on snow2d).
+#: A trust region truncates the step: the velocity criterion (the Newton step's size) would
+#: take a step cut short by the radius for a converged one. Measured: the stiff metal's
+#: condensed energy under ``-snes_type newtontr`` "converged" in one iteration per step while
+#: the ball fell through the bar (runs/experiments/README.md, "metal2d_stiff").
+_TRUST_REGION = (
+    "truncates Newton steps to its trust region, and pnetsim's convergence test measures the "
+    "step (a step cut short would pass for a converged one)"
+)
+#: SNES types refused before any output, with what each does that the implicit step cannot
+#: take, or needs that pnetsim's SNES has not (each of the latter stopped at the first step
+#: with PETSc's own message, on snow2d).
 UNSUPPORTED_SNES_TYPES = {
+    "newtontr": _TRUST_REGION,
+    "newtontrdc": _TRUST_REGION,
     "fas": "builds a hierarchy of SNESes with matrices of its own, which pnetsim cannot fill",
     "nasm": "solves on subdomains of the SNES's DM, and pnetsim's SNES has no DM to split",
     "aspin": "solves on subdomains of the SNES's DM, and pnetsim's SNES has no DM to split",
@@ -348,11 +354,9 @@ class ImplicitIntegrator(ParticleGridStages):
         if self.matrix_free and ksp.getPC().getType() not in MATRIX_FREE_PCS:
             raise SceneError(
                 "-pc_type",
-                f"{ksp.getPC().getType()} needs the assembled matrix, which -{MATRIX_FREE_OPTION} "
-                f"(default where the implicit CFL number is at most "
-                f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves out: "
-                f"use -pc_type "
-                f"{' or '.join(MATRIX_FREE_PCS)}, or add -{MATRIX_FREE_OPTION} false",
+                f"{ksp.getPC().getType()} needs the assembled matrix, which "
+                f"{self._matrix_free_leaves_out()}: use -pc_type {' or '.join(MATRIX_FREE_PCS)}, "
+                f"or add -{MATRIX_FREE_OPTION} false",
             )
         for prefix in (ksp.getOptionsPrefix() or "", ROBUST_PREFIX):
             if opts.hasName(prefix + GUESS_OPTION):
@@ -365,18 +369,11 @@ class ImplicitIntegrator(ParticleGridStages):
                 )
 
     def _check_snes_type(self, snes_type: str, opts: PETSc.Options) -> None:
-        """Refuse, before any output, a SNES type the implicit step cannot run: a trust region
-        (its truncated steps would pass pnetsim's step test), the types of
-        ``UNSUPPORTED_SNES_TYPES``, ``composite`` and ``python`` without the sub-solvers or
-        class they run, and ``ASSEMBLED_SNES_TYPES`` on a matrix-free Newton matrix."""
+        """Refuse, before any output, a SNES type the implicit step cannot run: those of
+        ``UNSUPPORTED_SNES_TYPES`` (a trust region among them: its truncated steps would pass
+        pnetsim's step test), ``composite`` and ``python`` without the sub-solvers or class
+        they run, and ``ASSEMBLED_SNES_TYPES`` on a matrix-free Newton matrix."""
         use = "use newtonls (the default, with the energy line search) or qn"
-        if snes_type in TRUST_REGION_TYPES:
-            raise SceneError(
-                "-snes_type",
-                f"{snes_type} truncates Newton steps to its trust region, and pnetsim's "
-                f"convergence test measures the step (a step cut short would pass for a "
-                f"converged one); {use}",
-            )
         if snes_type in UNSUPPORTED_SNES_TYPES:
             raise SceneError(
                 "-snes_type", f"{snes_type} {UNSUPPORTED_SNES_TYPES[snes_type]}; {use}"
@@ -393,11 +390,16 @@ class ImplicitIntegrator(ParticleGridStages):
         if self.matrix_free and snes_type in ASSEMBLED_SNES_TYPES:
             raise SceneError(
                 "-snes_type",
-                f"{snes_type} needs the assembled Newton matrix, which -{MATRIX_FREE_OPTION} "
-                f"(default where the implicit CFL number is at most "
-                f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves "
-                f"out: add -{MATRIX_FREE_OPTION} false, or {use}",
+                f"{snes_type} needs the assembled Newton matrix, which "
+                f"{self._matrix_free_leaves_out()}: add -{MATRIX_FREE_OPTION} false, or {use}",
             )
+
+    def _matrix_free_leaves_out(self) -> str:
+        """How a refusal says that this run's Newton matrix is matrix-free, and why."""
+        return (
+            f"-{MATRIX_FREE_OPTION} (default where the implicit CFL number is at most "
+            f"{MATRIX_FREE_CFL[self.grid.dim]:g}; here {self.implicit_cfl():.3g}) leaves out"
+        )
 
     @staticmethod
     def _check_newton_matrix_options(snes: PETSc.SNES, opts: PETSc.Options) -> None:

@@ -268,12 +268,29 @@ def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
     sand.destroy()
 
 
+def _fail_every_first_solve(imp) -> None:
+    """Make every first SNES solve of a minimization report a linear failure (the retry runs
+    the real solve)."""
+    from petsc4py import PETSc
+
+    solve = imp._snes_solve
+    state = {"fail": True}
+
+    def failing_once() -> int:
+        if state["fail"]:
+            state["fail"] = False
+            return PETSc.SNES.ConvergedReason.DIVERGED_LINEAR_SOLVE
+        state["fail"] = True
+        return solve()
+
+    imp._snes_solve = failing_once
+
+
 @pytest.mark.parametrize("matrix_free", ["true", "false"])
 def test_the_robust_retry_survives_an_active_set_change(matrix_free):
     """The robust KSP keeps its operators between retries: a resized system must not break it
     (PETSc: "Cannot change local size of Amat after use"). Matrix-free, it preconditions the
     operator with GAMG on the matrix assembled for it."""
-    from petsc4py import PETSc
 
     data = _drop(dt=5e-3)
     data["bodies"] = [  # a disc crossing cells: the number of active nodes changes
@@ -282,17 +299,7 @@ def test_the_robust_retry_survives_an_active_set_change(matrix_free):
     ]  # fmt: skip
     with petsc_options(pnetsim_matrix_free=matrix_free):
         scene, imp = build(data, comm=MPI.COMM_SELF)
-    solve = imp._snes_solve
-    state = {"fail": True}
-
-    def failing_once() -> int:  # every first solve of a minimization reports a linear failure
-        if state["fail"]:
-            state["fail"] = False
-            return PETSc.SNES.ConvergedReason.DIVERGED_LINEAR_SOLVE
-        state["fail"] = True
-        return solve()
-
-    imp._snes_solve = failing_once
+    _fail_every_first_solve(imp)
     sizes = set()
     for _ in range(6):
         imp.step(scene.integrator.dt)
@@ -493,21 +500,10 @@ def test_snes_mf_fails_a_linear_solve_to_the_cutback_without_the_robust_retry(ca
     """The robust retry's GAMG needs a matrix, and under -snes_mf PETSc's finite-difference
     operator is the only one (PETSc stopped with "No method getinfo for Mat of type mffd"):
     a failed linear solve goes to the step's retries, saying why there was no robust one."""
-    from petsc4py import PETSc
 
     with petsc_options(snes_mf=""):
         scene, imp = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
-    solve = imp._snes_solve
-    state = {"fail": True}
-
-    def failing_once() -> int:  # every first solve of a minimization reports a linear failure
-        if state["fail"]:
-            state["fail"] = False
-            return PETSc.SNES.ConvergedReason.DIVERGED_LINEAR_SOLVE
-        state["fail"] = True
-        return solve()
-
-    imp._snes_solve = failing_once
+    _fail_every_first_solve(imp)
     for _ in range(2):
         imp.step(scene.integrator.dt)
     assert imp.stats["robust_solves"] == 0 and imp.stats["inertial_retries"] == 2
