@@ -38,7 +38,7 @@ test-serial: $(STAMP)
 # A rank that fails outside a collective assertion would leave the other waiting: cap the time.
 test-mpi: $(STAMP)
 	timeout 900 $(MPIEXEC) -n 2 $(PY) -m pytest -p no:cacheprovider -m mpi
-	timeout 300 $(MPIEXEC) -n 4 $(PY) -m pytest -p no:cacheprovider -m mpi -q tests/test_migration.py
+	timeout 300 $(MPIEXEC) -n 4 $(PY) -m pytest -p no:cacheprovider -m mpi -q tests/test_migration.py tests/test_partition.py
 
 test: lint test-serial test-mpi
 

@@ -74,15 +74,13 @@ def _worker(case: str, quick: bool) -> None:
     from pnetsim.boundary import Walls
     from pnetsim.config import scene_from_dict
     from pnetsim.integrators import ExplicitIntegrator
-    from pnetsim.sampling import sample_particles
-    from pnetsim.simulation import grid_for_scene
+    from pnetsim.simulation import distribute
 
     dim = int(case[0])
     material = MATERIALS[case.split("-", 1)[1]]
     scene = scene_from_dict(scene_dict(dim, material, quick))
     comm = MPI.COMM_WORLD
-    grid = grid_for_scene(scene, comm)
-    particles, n_total = sample_particles(scene, grid)
+    grid, particles, n_total = distribute(scene, comm)
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
     models = [scene.materials[m] for m in scene.material_names]
     integ = ExplicitIntegrator(grid, particles, models, walls, scene.integrator.gravity)

@@ -157,14 +157,12 @@ def elastic_case(case: str, comm):
     from pnetsim.boundary import Walls
     from pnetsim.config import EnergyConfig
     from pnetsim.integrators import ImplicitIntegrator
-    from pnetsim.sampling import sample_particles
-    from pnetsim.simulation import grid_for_scene
+    from pnetsim.simulation import distribute
 
     c = SCENES[case]
     scene = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
     scene = replace(scene, energies={k: EnergyConfig() for k in scene.energies})
-    grid = grid_for_scene(scene, comm)
-    particles, n = sample_particles(scene, grid)
+    grid, particles, n = distribute(scene, comm)
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
     return ImplicitIntegrator.from_scene(scene, grid, particles, walls), scene, n
 
@@ -238,8 +236,7 @@ def _worker(
     from pnetsim.constitutive import VonMises
     from pnetsim.errors import SimulationError
     from pnetsim.integrators import ExplicitIntegrator, ImplicitIntegrator
-    from pnetsim.sampling import sample_particles
-    from pnetsim.simulation import grid_for_scene
+    from pnetsim.simulation import distribute
 
     c = SCENES[case]
     dt_implicit, n_implicit, n_explicit = c.dt, steps or c.steps, c.explicit_steps
@@ -272,8 +269,7 @@ def _worker(
                 energies[name] = replace(config, mu_s=mu_s_factor[-1] * model.mu)
         scene = replace(scene, energies=energies)
     comm = MPI.COMM_WORLD
-    grid = grid_for_scene(scene, comm)
-    particles, n_total = sample_particles(scene, grid)
+    grid, particles, n_total = distribute(scene, comm)
     walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
 
     def timed(integ, dt, n, warmup):

@@ -55,8 +55,10 @@ class Box:
 class Grid:
     """A distributed uniform grid over ``[0, size]`` with spacing ``dx``.
 
-    ``unsplit_axis`` keeps that axis whole in the process grid (PETSc decides the others); the
-    options ``-da_processors_x/y/z`` override it. Collective: construction.
+    ``proc_sizes`` (per axis, ``PETSc.DECIDE`` or a count) is the process grid PETSc starts
+    from, and ``ownership_ranges`` (per axis, the node count of each process slab) where the
+    cuts fall; left out, PETSc cuts each axis into near-equal slabs. The options
+    ``-da_processors_x/y/z`` override ``proc_sizes``. Collective: construction.
     """
 
     def __init__(
@@ -65,7 +67,8 @@ class Grid:
         dx: float,
         comm: PETSc.Comm | None = None,
         options_prefix: str | None = None,
-        unsplit_axis: int | None = None,
+        proc_sizes: Sequence[int] | None = None,
+        ownership_ranges: Sequence[Sequence[int]] | None = None,
     ) -> None:
         self.dim = len(cells)
         if self.dim not in (2, 3):
@@ -75,9 +78,10 @@ class Grid:
         self.inv_dx = 1.0 / self.dx
         self.nodes = tuple(c + 1 for c in self.cells)
         comm = comm or PETSc.COMM_WORLD
-        procs = [PETSc.DECIDE] * self.dim
-        if unsplit_axis is not None:
-            procs[unsplit_axis] = 1
+        if ownership_ranges is not None:
+            ownership_ranges = tuple(tuple(int(n) for n in r) for r in ownership_ranges)
+            proc_sizes = [len(r) for r in ownership_ranges]
+        procs = list(proc_sizes) if proc_sizes is not None else [PETSc.DECIDE] * self.dim
         da = PETSc.DMDA().create(
             dim=self.dim,
             dof=self.dim,
@@ -86,6 +90,7 @@ class Grid:
             stencil_type=PETSc.DMDA.StencilType.BOX,
             stencil_width=STENCIL_WIDTH,
             boundary_type=(PETSc.DM.BoundaryType.NONE,) * self.dim,
+            ownership_ranges=ownership_ranges,
             comm=comm,
             setup=False,
         )
@@ -106,7 +111,11 @@ class Grid:
         self.ghosted = Box(*zip(*da.getGhostRanges(), strict=True))
         # Owner lookup tables: per axis, the process coordinate owning each node (padded with
         # the last owner), the node counts, and the rank strides (x fastest).
-        ranges = da.getOwnershipRanges()
+        ranges = self.ownership_ranges = tuple(
+            tuple(int(n) for n in r) for r in da.getOwnershipRanges()
+        )
+        self.proc_sizes = tuple(len(r) for r in ranges)
+        self.options_prefix = options_prefix
         self._node_owner = np.zeros((self.dim, max(self.nodes)), np.int64)
         for axis, counts in enumerate(ranges):
             owner = np.repeat(np.arange(len(counts)), counts)
@@ -128,6 +137,13 @@ class Grid:
         out = np.empty(x.shape[0], np.int64)
         _owner_ranks(x, self.inv_dx, self._node_owner, self._nodes, self._proc_stride, out)
         return out
+
+    def base_nodes(self, x: np.ndarray) -> np.ndarray:
+        """Each particle's base node per axis, ``(N, dim)`` int64: ``⌊x/Δx − ½⌋`` clamped to
+        the grid (NaN to 0), the node whose owner owns the particle (``owner_ranks``)."""
+        f = x * self.inv_dx - 0.5
+        n = np.floor(np.where(f >= 1.0, f, 0.0))  # False for NaN, which goes to node 0
+        return np.minimum(n, self._nodes - 1).astype(np.int64)
 
     def owns(self, x: np.ndarray) -> np.ndarray:
         """Boolean mask of the particles this rank owns."""

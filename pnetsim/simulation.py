@@ -25,17 +25,25 @@ from pnetsim.integrators import Integrator, integrator_class
 from pnetsim.io import GridBlock, ParticleFile, read_checkpoint, write_checkpoint
 from pnetsim.io.rundir import CHECKPOINT_FILE, PARTICLES_FILE, prepare_run_dir
 from pnetsim.particles import ParticleSet
+from pnetsim.partition import balance, process_grid
 from pnetsim.progress import Progress
 from pnetsim.sampling import sample_particles
 
 
 def grid_for_scene(scene: Scene, comm: MPI.Comm = MPI.COMM_WORLD) -> Grid:
-    """The scene's DMDA. Subdomains are cut across gravity, not along it: particles settle on
-    the floor, so slabs stacked vertically would leave the upper ranks idle. The command line
-    (``-da_processors_x/y/z``) overrides this. Collective."""
-    g = np.abs(scene.integrator.gravity)
-    unsplit = int(np.argmax(g)) if g.max() > 0 else None
-    return Grid(scene.domain.cells, scene.domain.dx, comm=comm, unsplit_axis=unsplit)
+    """The scene's DMDA, split across gravity and the bodies' travel
+    (``pnetsim.partition.process_grid``), with PETSc's uniform cuts. Collective."""
+    procs = process_grid(scene, comm.size)
+    return Grid(scene.domain.cells, scene.domain.dx, comm=comm, proc_sizes=procs)
+
+
+def distribute(scene: Scene, comm: MPI.Comm = MPI.COMM_WORLD) -> tuple[Grid, ParticleSet, int]:
+    """The scene's grid with cuts of equal particle work (``pnetsim.partition.balance``),
+    this rank's particles of its bodies, and the global particle count. Collective."""
+    grid = grid_for_scene(scene, comm)
+    particles, n_total = sample_particles(scene, grid)
+    grid, particles = balance(grid, particles)
+    return grid, particles, n_total
 
 
 @dataclass(frozen=True)
@@ -72,7 +80,6 @@ class Simulation:
         self.stepping = TimeStepping.for_scene(scene)
         self.grid = grid_for_scene(scene, comm)
         self.models = [scene.materials[name] for name in scene.material_names]
-        self.walls = Walls(self.grid, scene.boundary, scene.domain.wall_cells)
         self.time, self.step, self.frame = 0.0, 0, 0
         self.outputs = 0  # scheduled frames written: the next is due at outputs · interval
         #: (step, time) of the checkpoint on disk, the state a failed step's message points to
@@ -86,6 +93,8 @@ class Simulation:
                 raise SceneError(
                     "bodies", "the bodies contain no particles (too small for the lattice)"
                 )
+        self.grid, particles = balance(self.grid, particles)
+        self.walls = Walls(self.grid, scene.boundary, scene.domain.wall_cells)
         self.integrator: Integrator = integrator_class(scene.integrator.type).from_scene(
             scene, self.grid, particles, self.walls
         )
