@@ -425,24 +425,59 @@ def summarize_runs(runs: list[dict]) -> dict:
 
 def run_implicit_benchmark(
     cases: tuple[str, ...] = DEFAULT_CASES,
-    ranks: int = 1,
+    ranks: int | tuple[int, ...] = 1,
     steps: int | None = None,
     energy: str | None = None,
     petsc_args: list[str] | None = None,
     sets: list[str] | None = None,
     repeat: int = 1,
 ) -> list[dict]:
-    """Run the workers (``repeat`` rounds over ``cases``) and print the table (and the stage
-    split). Returns one record per case (``summarize_runs``)."""
+    """Run the workers (``repeat`` rounds over ``cases`` at each rank count of ``ranks``) and
+    print a table per rank count (and the stage split), then, for several rank counts, each
+    case's speedup over the first. Returns one record per case and rank count
+    (``summarize_runs``, with ``ranks``)."""
     petsc_args, sets = petsc_args or [], sets or []
+    counts = (ranks,) if isinstance(ranks, int) else tuple(ranks)
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     check_sets(sets)
     rounds = [  # round after round over the cases: a slow minute hits every case alike
-        [_launch(case, ranks, steps, energy, sets, petsc_args) for case in cases]
+        {
+            (case, n): _launch(case, n, steps, energy, sets, petsc_args)
+            for case in cases
+            for n in counts
+        }
         for _ in range(repeat)
     ]
-    records = [summarize_runs([rnd[i] for rnd in rounds]) for i in range(len(cases))]
+    records = []
+    for n in counts:
+        table = [summarize_runs([rnd[case, n] for rnd in rounds]) | {"ranks": n} for case in cases]
+        _print_table(table, n, energy, sets, petsc_args, repeat)
+        records += table
+    if len(counts) > 1:
+        _print_speedups(rounds, cases, counts)
+    return records
+
+
+def _print_speedups(rounds: list[dict], cases: tuple[str, ...], counts: tuple[int, ...]) -> None:
+    """Per case and rank count, t(counts[0] ranks) / t(n ranks) of the implicit and the
+    explicit step, each from one round (the two runs minutes apart at most): median, range."""
+    print(f"\nspeedup over {counts[0]} rank(s), per round: median [min, max] of {len(rounds)}")
+    for case in cases:
+        for n in counts[1:]:
+            parts = []
+            for key, what in (("t_implicit", "implicit"), ("t_explicit", "explicit")):
+                ratios = [rnd[case, counts[0]][key] / rnd[case, n][key] for rnd in rounds]
+                parts.append(
+                    f"{what} {statistics.median(ratios):.2f} [{min(ratios):.2f}, {max(ratios):.2f}]"
+                )
+            print(f"  {case} at {n} ranks: {', '.join(parts)}")
+
+
+def _print_table(
+    records: list[dict], ranks: int, energy, sets: list[str], petsc_args: list[str], repeat: int
+) -> None:
+    """The table of one rank count's records, then their stage split."""
     for r in records:  # e.g. -log_view: before the table, so the table stays last
         if r["solver_output"]:
             print(f"==== {r['case']}: output of the PETSc options ====\n{r['solver_output']}\n")
@@ -492,7 +527,6 @@ def run_implicit_benchmark(
             f"{k.removeprefix('pnetsim: ')} {1e3 * v:.1f}" for k, v in sorted(r["stages"].items())
         )
         print(f"  {r['case']}: {split}")
-    return records
 
 
 if __name__ == "__main__":

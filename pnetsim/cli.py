@@ -61,7 +61,12 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--cases", help="comma-separated subset, e.g. 2d-sand,3d-metal (implicit: sand2d,...)"
     )
-    bench.add_argument("--ranks", type=int, default=1, help="implicit: MPI ranks per worker")
+    bench.add_argument(
+        "--ranks",
+        default="1",
+        help="implicit: MPI ranks per worker, or several (1,2): each round runs every case at "
+        "each, and the speedups over the first are printed",
+    )
     bench.add_argument("--steps", type=int, help="implicit: steps timed per scene")
     bench.add_argument(
         "--repeat",
@@ -191,10 +196,14 @@ def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
         unknown = sorted(set(cases) - set(SCENES))
         if unknown:
             _fail(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(SCENES)}")
-        for name in ("repeat", "ranks", "steps"):  # --steps may be left out (None)
-            value = getattr(args, name)
-            if value is not None and value < 1:
-                _fail(f"--{name}: expected a positive count, got {value}")
+        try:
+            ranks = tuple(int(n) for n in args.ranks.split(","))
+        except ValueError:
+            _fail(f"--ranks: expected rank counts separated by commas, got {args.ranks!r}")
+        for name, values in (("repeat", [args.repeat]), ("ranks", ranks), ("steps", [args.steps])):
+            for value in values:  # --steps may be left out (None)
+                if value is not None and value < 1:
+                    _fail(f"--{name}: expected a positive count, got {value}")
         energy = args.energy
         if energy is not None and energy not in ENERGY_KEYWORDS:
             if not Path(energy).is_file():
@@ -206,9 +215,7 @@ def _cmd_bench(args: argparse.Namespace, petsc_args: list[str]) -> int:
             check_sets(args.set)
         except ValueError as exc:
             _fail(str(exc))
-        run_implicit_benchmark(
-            cases, args.ranks, args.steps, energy, petsc_args, args.set, args.repeat
-        )
+        run_implicit_benchmark(cases, ranks, args.steps, energy, petsc_args, args.set, args.repeat)
         return 0
     if petsc_args:
         _fail(f"bench explicit takes no PETSc options: {' '.join(petsc_args)}")

@@ -116,6 +116,33 @@ def test_the_table_names_a_run_that_warned_it_is_not_faithful(monkeypatch, capsy
     assert "warned" not in capsys.readouterr().out
 
 
+def test_several_rank_counts_give_a_table_each_and_the_speedups_per_round(monkeypatch, capsys):
+    """``--ranks 1,2``: every round runs each case at each count, and each speedup is the
+    ratio of two runs of one round (a slow minute slows both)."""
+    import pnetsim.bench_implicit as bench
+
+    base = _run(10.0, 1.0) | {
+        "case": "sand3d", "steps": 1, "particles": 10, "dofs": 20, "fixed_point_max": 2,
+        "newton_per_solve": 1.0, "ksp_per_newton": 2.0, "objective_per_newton": 2.0,
+        "contraction": None, "yielding": None, "cutbacks": 0, "bytes_per_particle": 3e3,
+        "rebuilds": 0, "implicit_cfl": 0.9, "matrix_free": True, "stages": {},
+        "solver_output": "", "warning": None,
+    }  # fmt: skip
+    # Round 1 is slow (t × 2 at both counts), round 2 quiet: the speedups are 1.5 and 1.6.
+    times = iter([(0.20, 2e-3), (0.40 / 3, 1e-3), (0.10, 1e-3), (0.0625, 0.5e-3)])
+
+    def launch(case, ranks, *args):
+        t_imp, t_exp = next(times)
+        return base | {"t_implicit": t_imp, "t_explicit": t_exp}
+
+    monkeypatch.setattr(bench, "_launch", launch)
+    records = bench.run_implicit_benchmark(("sand3d",), ranks=(1, 2), repeat=2)
+    out = capsys.readouterr().out
+    assert [r["ranks"] for r in records] == [1, 2]
+    assert "implicit vs explicit, 1 rank(s)" in out and "implicit vs explicit, 2 rank(s)" in out
+    assert "sand3d at 2 ranks: implicit 1.55 [1.50, 1.60], explicit 2.00 [2.00, 2.00]" in out
+
+
 def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
     """``elastic_case`` (bench/step_parts.py, bench/assembly_bench.py): the case's scene at
     its implicit Δt, every plastic material relaxed around NN = ψ, no network loaded."""

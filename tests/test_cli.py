@@ -96,6 +96,8 @@ def test_a_failed_run_keeps_its_message_when_its_solver_refuses_to_be_destroyed(
     [
         (["--steps", "0"], "--steps: expected a positive count, got 0"),
         (["--ranks", "0"], "--ranks: expected a positive count, got 0"),
+        (["--ranks", "1,0"], "--ranks: expected a positive count, got 0"),
+        (["--ranks", "1,two"], "--ranks: expected rank counts separated by commas, got '1,two'"),
         (["--energy", "no_such.pt"], "--energy: no model file no_such.pt"),
         (
             ["--cases", "metal2d", "--steps", "1", "--energy", "models/sand2d.pt"],
