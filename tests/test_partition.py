@@ -8,6 +8,7 @@ from petsc4py import PETSc
 
 from pnetsim.config import scene_from_dict
 from pnetsim.errors import OptionsError
+from pnetsim.io import read_frame
 from pnetsim.partition import balance, balanced_counts, partition_choice, process_grid
 from pnetsim.sampling import sample_particles
 from pnetsim.simulation import Simulation, grid_for_scene
@@ -68,13 +69,16 @@ def test_an_unknown_partition_is_refused():
             partition_choice()
 
 
-def _off_centre(dim):
+def _off_centre_body(dim):
     """A box in the low corner whose halves and quarters along x and y end between nodes
     (at (k + ½) Δx, where the owner of a particle changes), so 2 and 4 ranks can share it
     out exactly."""
     body = {"shape": "box", "material": "soft"}
-    body.update(lower=[3.5 / 32] * dim, upper=[11.5 / 32, 15.5 / 32, 13.5 / 32][:dim])
-    return scene_from_dict(scene_dict(dim, bodies=[body]))
+    return body | {"lower": [3.5 / 32] * dim, "upper": [11.5 / 32, 15.5 / 32, 13.5 / 32][:dim]}
+
+
+def _off_centre(dim):
+    return scene_from_dict(scene_dict(dim, bodies=[_off_centre_body(dim)]))
 
 
 @pytest.mark.mpi
@@ -129,3 +133,32 @@ def test_a_run_and_its_restart_start_from_balanced_cuts(shared_dir):
         counts = comm.allgather(len(again.particles))
         assert_all_ranks(max(counts) <= 1.1 * again.n_total / comm.size, f"balanced: {counts}")
         again.close()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("integrator", ["explicit", "implicit"])
+def test_a_run_on_moved_cuts_matches_the_run_on_one_rank(shared_dir, integrator):
+    """The cuts change where particles are summed, not what a run computes."""
+    comm = MPI.COMM_WORLD
+    data = scene_dict(
+        2,
+        bodies=[_off_centre_body(2) | {"velocity": [0.5, -0.5]}],
+        integrator={"type": integrator, "dt": 1e-4 if integrator == "explicit" else 1e-3},
+        time={"end": 2e-3 if integrator == "explicit" else 6e-3},
+        output={"interval": 1.0},
+    )
+    scene = scene_from_dict(data)
+    serial = Simulation(scene, shared_dir / f"one-{comm.rank}", MPI.COMM_SELF, progress="none")
+    serial.run()
+    serial.close()
+    sim = Simulation(scene, shared_dir / "all", comm, progress="none")
+    moved = sim.grid.ownership_ranges
+    assert_all_ranks(len(sim.particles) > 0, f"particles on every rank (cuts {moved})")
+    sim.run()
+    sim.close()
+    a = read_frame(shared_dir / f"one-{comm.rank}" / "particles.h5")
+    b = read_frame(shared_dir / "all" / "particles.h5")
+    assert_all_ranks(a["step"] == b["step"] > 0, f"steps {a['step']} {b['step']}")
+    for key in ("x", "v", "F"):
+        err = np.abs(a[key] - b[key]).max() / np.abs(a[key]).max()
+        assert_all_ranks(err < 1e-9, f"{key}: relative difference {err} on cuts {moved}")
