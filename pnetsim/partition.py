@@ -18,9 +18,10 @@ of its node slabs,
 
 so each of the P_a slabs carries about 1/P_a of Σ w_a (each at least ``STENCIL_WIDTH`` nodes
 wide, as the DMDA requires). The axes are balanced one at a time, from the marginal costs:
-exact for one split axis, approximate where several are split. The cuts are static,
-decided at the start of a run (and of a restart) from the particles then; a run whose bodies
-travel across a cut loses the balance (docs/scenes.md, "Ranks and subdomains").
+exact for one split axis, approximate where several are split. The cuts are decided at
+the start of a run (and of a restart) from the particles then, and again at any frame where
+the busiest rank's work exceeds ``-pnetsim_rebalance`` times the mean (``Simulation``;
+docs/scenes.md, "Ranks and subdomains").
 
 ``-pnetsim_partition particles|uniform`` chooses these cuts (the default) or PETSc's.
 """
@@ -38,6 +39,11 @@ from pnetsim.migration import migrate
 from pnetsim.particles import ParticleSet
 
 PARTITION_OPTION = "pnetsim_partition"
+REBALANCE_OPTION = "pnetsim_rebalance"
+#: Re-cut at a frame where the busiest rank carries this many times the mean work: a re-cut
+#: builds a new grid and integrator (a Newton matrix's preallocation, its solvers' set-up),
+#: worth it for a lasting imbalance, not for a cut's granularity (sand3d's 53.8 % is 1.08).
+REBALANCE = 1.2
 PARTITIONS = ("particles", "uniform")
 #: A grid node's share of a step's work, in particles: its clearing, grid update and active
 #: scan against a particle's transfers and stress (``bench/partition_costs.py``).
@@ -122,26 +128,66 @@ def particle_costs(grid: Grid, particles: ParticleSet) -> list[np.ndarray]:
     return costs
 
 
-def balance(grid: Grid, particles: ParticleSet) -> tuple[Grid, ParticleSet]:
-    """The grid with its cuts at the particles' quantiles (same process grid, same options
-    prefix) and the particles migrated to it; ``grid`` itself where the cuts do not move or
-    ``-pnetsim_partition uniform`` is set. A replaced ``grid`` is destroyed. Collective."""
-    if partition_choice() == "uniform" or grid.comm.size == 1:
-        return grid, particles
+def balanced_ranges(grid: Grid, particles: ParticleSet) -> tuple[tuple[int, ...], ...]:
+    """Per axis, the node counts of the slabs that share ``w_a`` out evenly on the grid's
+    process grid. Collective."""
     costs = particle_costs(grid, particles)
-    ranges = tuple(
+    return tuple(
         tuple(int(c) for c in balanced_counts(cost, procs)) if procs > 1 else (nodes,)
         for cost, procs, nodes in zip(costs, grid.proc_sizes, grid.nodes, strict=True)
     )
-    if ranges == grid.ownership_ranges:
-        return grid, particles
-    balanced = Grid(
+
+
+def regrid(
+    grid: Grid, ranges: tuple[tuple[int, ...], ...], particles: ParticleSet
+) -> tuple[Grid, ParticleSet]:
+    """A grid like ``grid`` (cells, Δx, options prefix) cut at ``ranges``, and the particles
+    migrated to it. ``grid`` is left as it is. Collective."""
+    new = Grid(
         grid.cells,
         grid.dx,
         comm=grid.da.getComm(),
         options_prefix=grid.options_prefix,
         ownership_ranges=ranges,
     )
+    particles, _ = migrate(particles, new)
+    return new, particles
+
+
+def balance(grid: Grid, particles: ParticleSet) -> tuple[Grid, ParticleSet]:
+    """The grid with its cuts at the particles' quantiles (same process grid, same options
+    prefix) and the particles migrated to it; ``grid`` itself where the cuts do not move or
+    ``-pnetsim_partition uniform`` is set. A replaced ``grid`` is destroyed. Collective."""
+    if partition_choice() == "uniform" or grid.comm.size == 1:
+        return grid, particles
+    ranges = balanced_ranges(grid, particles)
+    if ranges == grid.ownership_ranges:
+        return grid, particles
+    balanced, particles = regrid(grid, ranges, particles)
     grid.destroy()
-    particles, _ = migrate(particles, balanced)
     return balanced, particles
+
+
+def imbalance(grid: Grid, particles: ParticleSet) -> float:
+    """The busiest rank's work over the mean, work = particles + ``NODE_COST`` · owned nodes
+    (1 on one rank). Collective."""
+    nodes = np.prod(np.subtract(grid.owned.stop, grid.owned.start))
+    work = np.array(grid.comm.allgather(len(particles) + NODE_COST * float(nodes)))
+    return float(work.max() / work.mean())
+
+
+def rebalance_threshold() -> float:
+    """``-pnetsim_rebalance R``: re-cut at a frame where ``imbalance`` exceeds R ≥ 1 (default
+    ``REBALANCE``; 0 never re-cuts, nor does ``-pnetsim_partition uniform``). Read before a run
+    writes anything; a value below 1 (but 0) or not a number is an ``OptionsError``."""
+    opts = PETSc.Options()
+    try:
+        value = opts.getReal(REBALANCE_OPTION, REBALANCE)
+    except PETSc.Error:
+        value = None
+    if value is None or not (value == 0 or value >= 1):
+        raise OptionsError(
+            f"-{REBALANCE_OPTION}: must be 0 (never) or a ratio of at least 1 of the busiest "
+            f"rank's work to the mean, got {opts.getString(REBALANCE_OPTION)!r}"
+        )
+    return 0.0 if partition_choice() == "uniform" else value

@@ -25,7 +25,14 @@ from pnetsim.integrators import Integrator, integrator_class
 from pnetsim.io import GridBlock, ParticleFile, read_checkpoint, write_checkpoint
 from pnetsim.io.rundir import CHECKPOINT_FILE, PARTICLES_FILE, prepare_run_dir
 from pnetsim.particles import ParticleSet
-from pnetsim.partition import balance, process_grid
+from pnetsim.partition import (
+    balance,
+    balanced_ranges,
+    imbalance,
+    process_grid,
+    rebalance_threshold,
+    regrid,
+)
 from pnetsim.progress import Progress
 from pnetsim.sampling import sample_particles
 
@@ -78,6 +85,7 @@ class Simulation:
     ) -> None:
         self.scene, self.comm, self.out_dir = scene, comm, Path(out_dir)
         self.stepping = TimeStepping.for_scene(scene)
+        self.rebalance_at = rebalance_threshold()
         self.grid = grid_for_scene(scene, comm)
         self.models = [scene.materials[name] for name in scene.material_names]
         self.time, self.step, self.frame = 0.0, 0, 0
@@ -215,7 +223,34 @@ class Simulation:
     def next_output(self) -> float:
         return self.outputs * self.scene.output.interval
 
-    def _write_frame(self, scheduled: bool = True) -> None:
+    def _rebalance(self) -> str:
+        """Where the busiest rank's work exceeds ``rebalance_at`` times the mean, re-cut the
+        grid at the particles' quantiles and rebuild the walls and the integrator on it (the
+        particles carry the state from step to step; ``continue_from`` the run's record).
+        Returns the frame line's note of it, or "". Collective."""
+        if not self.rebalance_at or self.comm.size == 1:
+            return ""
+        before = imbalance(self.grid, self.particles)
+        if before <= self.rebalance_at:
+            return ""
+        ranges = balanced_ranges(self.grid, self.particles)
+        if ranges == self.grid.ownership_ranges:
+            return ""
+        previous = self.integrator
+        grid, particles = regrid(self.grid, ranges, previous.particles)
+        previous.destroy()
+        self.grid.destroy()
+        self.grid = grid
+        self.walls = Walls(grid, self.scene.boundary, self.scene.domain.wall_cells)
+        self.integrator = integrator_class(self.scene.integrator.type).from_scene(
+            self.scene, grid, particles, self.walls
+        )
+        self.integrator.continue_from(previous)
+        return f"re-cut: busiest rank {before:.2f} -> {imbalance(grid, particles):.2f} x mean"
+
+    def _write_frame(self, scheduled: bool = True, rebalance: bool = False) -> None:
+        """Write the frame, then (``rebalance``) re-cut the grid if it is due, and print the
+        frame line, with the re-cut's note."""
         with log.stage(log.OUTPUT):
             block = None
             if self.scene.output.grid_mass:
@@ -226,12 +261,14 @@ class Simulation:
                 )
             self.file.write_frame(self.frame, self.time, self.step, self.particles, grid_mass=block)
             self.frame_time = self.time
+        info = self.integrator.progress_info()  # of the steps since the last frame
+        note = self._rebalance() if rebalance else ""
         self.progress.frame(
             self.frame,
             self.time,
             self.step,
             str(self.out_dir / PARTICLES_FILE),
-            info=self.integrator.progress_info(),
+            info="; ".join(filter(None, (info, note))),
         )
         self.frame += 1
         self.outputs += scheduled
@@ -265,7 +302,7 @@ class Simulation:
             self.progress.step(self.time, self.step)
             wrote_last = False
             if self.time >= self.next_output - eps:
-                self._write_frame()
+                self._write_frame(rebalance=True)
                 wrote_last = True
                 if self.frame % self.scene.output.checkpoint_every == 0:
                     self._checkpoint()

@@ -9,7 +9,13 @@ from petsc4py import PETSc
 from pnetsim.config import scene_from_dict
 from pnetsim.errors import OptionsError
 from pnetsim.io import read_frame
-from pnetsim.partition import balance, balanced_counts, partition_choice, process_grid
+from pnetsim.partition import (
+    balance,
+    balanced_counts,
+    partition_choice,
+    process_grid,
+    rebalance_threshold,
+)
 from pnetsim.sampling import sample_particles
 from pnetsim.simulation import Simulation, grid_for_scene
 
@@ -162,3 +168,65 @@ def test_a_run_on_moved_cuts_matches_the_run_on_one_rank(shared_dir, integrator)
     for key in ("x", "v", "F"):
         err = np.abs(a[key] - b[key]).max() / np.abs(a[key]).max()
         assert_all_ranks(err < 1e-9, f"{key}: relative difference {err} on cuts {moved}")
+
+
+def test_a_rebalance_threshold_below_one_is_refused():
+    for value in ("0.5", "abc"):
+        with petsc_options(pnetsim_rebalance=value):
+            with pytest.raises(OptionsError, match=r"-pnetsim_rebalance: must be 0 .* got"):
+                rebalance_threshold()
+    with petsc_options(pnetsim_rebalance="1.5"):
+        assert rebalance_threshold() == 1.5
+    with petsc_options(pnetsim_rebalance="1.5", pnetsim_partition="uniform"):
+        assert rebalance_threshold() == 0.0
+
+
+def _thrown_sideways(integrator):
+    """The off-centre box thrown along x, the cut axis: it crosses the first cut within a
+    frame or two."""
+    explicit = integrator == "explicit"
+    return scene_dict(
+        2,
+        bodies=[_off_centre_body(2) | {"velocity": [4.0, 0.0]}],
+        integrator={"type": integrator, "dt": 1e-4 if explicit else 1e-3},
+        time={"end": 0.05 if explicit else 0.03},
+        output={"interval": 0.01 if explicit else 0.005},
+    )
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("integrator", ["explicit", "implicit"])
+def test_frames_re_cut_the_grid_behind_a_travelling_body_and_the_run_stays_the_same(
+    shared_dir, integrator, capsys
+):
+    comm = MPI.COMM_WORLD
+    scene = scene_from_dict(_thrown_sideways(integrator))
+    serial = Simulation(scene, shared_dir / f"one-{comm.rank}", MPI.COMM_SELF, progress="none")
+    serial.run()
+    serial.close()
+    cuts = {}
+    for threshold in ("1.2", "0"):
+        with petsc_options(pnetsim_rebalance=threshold):
+            sim = Simulation(scene, shared_dir / threshold, comm, progress="log")
+            first = sim.grid.ownership_ranges
+            sim.run()
+            said = "re-cut: busiest rank" in capsys.readouterr().out  # rank 0 prints
+            expected = threshold != "0" and comm.size > 1
+            assert_all_ranks(comm.rank != 0 or said == expected, f"a frame line said so: {said}")
+            cuts[threshold] = (first, sim.grid.ownership_ranges)
+            steps = sim.step
+            assert_all_ranks(sim.integrator.step_index == steps, "the step count carried")
+            if integrator == "implicit":
+                counted = sim.integrator.stats["steps"]
+                assert_all_ranks(counted == steps, f"{counted} of {steps} steps counted")
+            sim.close()
+        a = read_frame(shared_dir / f"one-{comm.rank}" / "particles.h5")
+        b = read_frame(shared_dir / threshold / "particles.h5")
+        assert_all_ranks(np.array_equal(a["id"], b["id"]), "every particle once")
+        for key in ("x", "v", "F"):
+            err = np.abs(a[key] - b[key]).max() / np.abs(a[key]).max()
+            assert_all_ranks(err < 1e-9, f"-pnetsim_rebalance {threshold}: {key} differs by {err}")
+    first, last = cuts["0"]
+    assert_all_ranks(first == last, f"never re-cut: {first} -> {last}")
+    first, last = cuts["1.2"]
+    assert_all_ranks(comm.size == 1 or first != last, f"re-cut behind the body: {first} -> {last}")

@@ -56,6 +56,11 @@ class Integrator(Protocol):
 
     def progress_info(self) -> str: ...
 
+    def continue_from(self, previous: Integrator) -> None:
+        """Take over the run-long record of the integrator this one replaces on a re-cut grid
+        (its step count, counters, warnings given), so the run reads as one."""
+        ...
+
     def destroy(self) -> None: ...
 
 
@@ -221,6 +226,9 @@ class ParticleGridStages:
 
     def progress_info(self) -> str:
         return ""
+
+    def continue_from(self, previous: ParticleGridStages) -> None:
+        self.step_index = previous.step_index
 
     def destroy(self) -> None:
         for vec in (self._mass_local, self._mom_local, self._vel_local, self._mass, self._mom):

@@ -808,6 +808,14 @@ class ImplicitIntegrator(ParticleGridStages):
             )
 
     # ------------------------------------------------------------------------------ protocol
+    def continue_from(self, previous: ImplicitIntegrator) -> None:
+        """The step count, the counters ``progress_info`` and the bench read, and the tolerance
+        warnings (given once a run)."""
+        super().continue_from(previous)
+        self.stats, self._reported = dict(previous.stats), dict(previous._reported)
+        self.tolerance_warnings = list(previous.tolerance_warnings)
+        self.fixed_point_counts = list(previous.fixed_point_counts)
+
     def progress_info(self) -> str:
         """Mean F₀ iterations (and the most in one step), Newton iterations and KSP iterations
         per step since last call, and (network energies) the fraction of particles outside the
