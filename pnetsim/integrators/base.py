@@ -65,7 +65,7 @@ class Integrator(Protocol):
 
 
 @nb.njit(cache=True)
-def _outside(x: np.ndarray, lo: float, hi: np.ndarray, ids: np.ndarray) -> tuple[int, int]:
+def count_outside(x: np.ndarray, lo: float, hi: np.ndarray, ids: np.ndarray) -> tuple[int, int]:
     """(count, smallest id) of particles outside [lo, hi) on some axis, or not finite."""
     count, first = 0, np.iinfo(np.int64).max
     for q in range(x.shape[0]):
@@ -174,7 +174,7 @@ class ParticleGridStages:
         """Collective: every particle still has its whole stencil on the grid, no NaN."""
         grid, x = self.grid, self.particles.x
         hi = np.asarray(grid.size) - 0.5 * grid.dx
-        n_local, first_local = _outside(x, 0.5 * grid.dx, hi, self.particles.id)
+        n_local, first_local = count_outside(x, 0.5 * grid.dx, hi, self.particles.id)
         n_bad = grid.comm.allreduce(n_local, op=MPI.SUM)  # the one collective of the good case
         if n_bad == 0:
             return

@@ -33,11 +33,12 @@ Newton starts from v* + Δt ā (``initial_guess = "previous"``): ā is the P2G o
 acceleration each particle took from internal and wall forces in its last step
 (``particles.accel``), so a body resting or flowing steadily starts next to its solution.
 
-Faults: a diverged SNES, a NaN, or a fixed-point loop at its cap retries the step from v* (when
-it started from ā), then as two steps of Δt/2 from v* (nested up to ``max_cutbacks``); every
-retry is logged on rank 0; a step that cannot
-recover raises ``SimulationError`` naming the step and the cause. A failed step changes no
-particle: the particles move only after a converged solve.
+Faults: a diverged SNES, a NaN, a fixed-point loop at its cap, or solved velocities that would
+carry a particle off the grid retry the step from v* (when it started from ā), then as two
+steps of Δt/2 from v* (nested up to ``max_cutbacks``); every retry is logged on rank 0; a
+step that cannot recover raises ``SimulationError`` naming the step and the cause. A failed
+step changes no particle: the particles move only after a converged solve, and a G2P that
+would leave the grid is undone.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ from pnetsim.constitutive.model import ConstitutiveModel
 from pnetsim.errors import PnetsimError, SceneError, SimulationError
 from pnetsim.grid import Grid
 from pnetsim.integrators.anderson import Anderson
-from pnetsim.integrators.base import ParticleGridStages
+from pnetsim.integrators.base import ParticleGridStages, count_outside
 from pnetsim.integrators.energy import CondensedEnergy, ElasticEnergy, RelaxedEnergy
 from pnetsim.integrators.potential import IncrementalPotential
 from pnetsim.particles import ParticleSet
@@ -767,6 +768,10 @@ class ImplicitIntegrator(ParticleGridStages):
         try:
             with log.stage(log.SOLVE):
                 self._solve(dt, guess)
+            with log.stage(log.G2P):
+                # a converged solve left the acceleration on the grid (``_record_acceleration``)
+                recorded = self.settings.initial_guess == "previous"
+                self._g2p_within_grid(dt, self._acc_local if recorded else None)
         except PETSc.Error as exc:  # a PETSc failure, not a convergence one: no retry
             raise SimulationError(
                 f"step {self.step_index + 1}: PETSc failed inside the implicit solve at "
@@ -790,13 +795,40 @@ class ImplicitIntegrator(ParticleGridStages):
             self._advance(dt / 2, depth + 1, "inertial")
             return
         with log.stage(log.G2P):
-            # a converged solve left the acceleration on the grid (``_record_acceleration``)
-            recorded = self.settings.initial_guess == "previous"
-            self._g2p(dt, self._acc_local if recorded else None)
             self._return_map()
         with log.stage(log.MIGRATION):
             self._check_domain(dt)
             self._migrate()
+
+    def _g2p_within_grid(self, dt: float, accel: PETSc.Vec | None) -> None:
+        """G2P, unless it would move a particle off the grid: a converged solve whose
+        velocities do (metal2d_stiff from ā, snow2d's network energy after a failed linear
+        solve, at 10⁴–10⁵ m/s) found a spurious fixed point, so the particles are put back
+        and the step fails like a diverged one (``StepFailure``). Each particle moves by at
+        most Δt max_i |v_ia| along axis a (G2P's weights are convex), so the particles are
+        copied first only where one is that close to the grid's margin. Collective."""
+        grid, p = self.grid, self.particles
+        speed = np.abs(grid.global_view(self._mom)).reshape(-1, grid.dim).max(axis=0, initial=0.0)
+        reach = np.empty_like(speed)
+        grid.comm.Allreduce(speed, reach, op=MPI.MAX)
+        reach *= dt
+        lo, hi = 0.5 * grid.dx, np.asarray(grid.size) - 0.5 * grid.dx
+        near = bool(np.any(~((p.x - reach >= lo) & (p.x + reach < hi))))  # NaN reach: near
+        saved = None
+        if grid.comm.allreduce(near, op=MPI.LOR):
+            saved = {k: getattr(p, k).copy() for k in ("x", "v", "C", "F", "accel")}
+        self._g2p(dt, accel)
+        if saved is None:
+            return
+        n_bad = grid.comm.allreduce(count_outside(p.x, lo, hi, p.id)[0], op=MPI.SUM)
+        if n_bad == 0:
+            return
+        for k, a in saved.items():
+            getattr(p, k)[:] = a
+        raise StepFailure(
+            f"the solved velocities (up to {reach.max() / dt:.3g} m/s) move {n_bad} particle(s) "
+            f"off the grid"
+        )
 
     def _log_retry(self, failure: StepFailure, how: str) -> None:
         """Say on rank 0's stderr why the current step is retried, and how."""

@@ -1,5 +1,6 @@
 """The implicit integrator against analysis, the explicit ground truth, and itself on 2 ranks."""
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -1112,3 +1113,50 @@ def test_a_trained_model_runs_and_particles_outside_its_range_are_reported():
     imp.step(scene.integrator.dt / 100)
     assert "WARNING" in imp.progress_info()
     imp.destroy()
+
+
+def _fling_after(imp, attempts: int) -> list[float]:
+    """Make the first ``attempts`` converged solves end with the heaviest node's x velocity at
+    1e5 m/s (on every rank), as a spurious fixed point would; returns the particles' x at
+    each sabotaged G2P's start."""
+    solve, seen = imp._solve, []
+
+    def flinging(dt, guess):
+        solve(dt, guess)
+        if len(seen) < attempts:
+            seen.append(imp.particles.x.copy())
+            mass = imp.grid.global_view(imp._mass, 1).ravel()
+            if mass.size:
+                imp.grid.global_view(imp._mom).reshape(-1, imp.grid.dim)[np.argmax(mass), 0] = 1e5
+
+    imp._solve = flinging
+    return seen
+
+
+@pytest.mark.mpi
+def test_velocities_that_would_fling_particles_off_the_grid_fail_the_step_and_are_undone(capsys):
+    """The step is retried (from v*, then with Δt/2) from the particles as they were: the
+    result equals a step from v* that nobody sabotaged."""
+    data = _drop(dt=2e-3)
+    scene, imp = build(data)
+    _, clean = build(data | {"integrator": data["integrator"] | {"initial_guess": "inertial"}})
+    dt = scene.integrator.dt
+    for integ in (imp, clean):
+        integ.step(dt)
+    seen = _fling_after(imp, 1)
+    imp.step(dt)
+    clean.step(dt)
+    assert_all_ranks(imp.stats["inertial_retries"] == 1, f"{imp.stats}")
+    a, b = gather_by_id(imp.particles), gather_by_id(clean.particles)
+    err = max(np.abs(a[k] - b[k]).max() for k in ("x", "v", "F"))
+    assert_all_ranks(err < 1e-12, f"the retry started from the undone G2P: {err}")
+    said = re.search(
+        r"move \d+ particle\(s\) off the grid; retrying from v\*", capsys.readouterr().err
+    )
+    assert_all_ranks(len(seen) == 1 and (MPI.COMM_WORLD.rank > 0 or bool(said)), "logged")
+    # Flung at every attempt: the cutbacks run out, and the run stops naming the cause.
+    _fling_after(imp, 100)
+    with pytest.raises(SimulationError, match=r"off the grid at dt = .* after 4 cutback\(s\)"):
+        imp.step(dt)
+    imp.destroy()
+    clean.destroy()
