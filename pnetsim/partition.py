@@ -32,31 +32,29 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from pnetsim.config import Scene
+from pnetsim.config import BodyConfig, Scene
 from pnetsim.errors import OptionsError
 from pnetsim.grid import STENCIL_WIDTH, Grid
 from pnetsim.migration import migrate
 from pnetsim.particles import ParticleSet
 
 PARTITION_OPTION = "pnetsim_partition"
+PARTITIONS = ("particles", "uniform")
 REBALANCE_OPTION = "pnetsim_rebalance"
 #: Re-cut at a frame where the busiest rank carries this many times the mean work: a re-cut
 #: builds a new grid and integrator (a Newton matrix's preallocation, its solvers' set-up),
 #: worth it for a lasting imbalance, not for a cut's granularity (sand3d's 53.8 % is 1.08).
 REBALANCE = 1.2
-PARTITIONS = ("particles", "uniform")
 #: A grid node's share of a step's work, in particles: its clearing, grid update and active
 #: scan against a particle's transfers and stress (``bench/partition_costs.py``).
 NODE_COST = 1.0 / 64.0
-
-
 #: An axis is the bodies' travel axis where their centre of mass, at its initial velocity,
 #: crosses at least this fraction of the domain during the run, and twice as far as along
 #: the other horizontal axis.
 TRAVEL_FRACTION = 0.1
 
 
-def _body_mass(scene: Scene, body) -> float:
+def _body_mass(scene: Scene, body: BodyConfig) -> float:
     if body.shape == "box":
         volume = float(np.prod(np.subtract(body.upper, body.lower)))
     else:
@@ -179,7 +177,7 @@ def imbalance(grid: Grid, particles: ParticleSet) -> float:
 def rebalance_threshold() -> float:
     """``-pnetsim_rebalance R``: re-cut at a frame where ``imbalance`` exceeds R ≥ 1 (default
     ``REBALANCE``; 0 never re-cuts, nor does ``-pnetsim_partition uniform``). Read before a run
-    writes anything; a value below 1 (but 0) or not a number is an ``OptionsError``."""
+    writes anything; a value in (0, 1), or not a number, is an ``OptionsError``."""
     opts = PETSc.Options()
     try:
         value = opts.getReal(REBALANCE_OPTION, REBALANCE)
