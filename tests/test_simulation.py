@@ -281,6 +281,8 @@ def test_snes_mf_steps_like_the_exact_hessian_on_every_rank(shared_dir):
             {"pnetsim_jacobian_per_step": "3"},
             "-pnetsim_jacobian_per_step: must be true or false",
         ),
+        (OptionsError, {"pnetsim_partition": "rcb"}, "-pnetsim_partition: must be one of"),
+        (OptionsError, {"pnetsim_rebalance": "0.5"}, "-pnetsim_rebalance: must be 0 (never)"),
         (SceneError, {"snes_lag_jacobian": "-2"}, "-snes_lag_jacobian: -2 keeps the run's first"),
         (
             SceneError,
