@@ -17,6 +17,11 @@ others G(F₀) = ∂ψ/∂F(F₀), so NN = ψ makes Ψ = ψ there: the exact ene
 elastic, where a network would only approximate it, at a fraction of the cost. Which particles
 use which NN is fixed with F₀, so Ψ stays smooth during each minimization (bench/README.md:
 the network's cost scales with the yielding share, `yld`: 8–63 % of the particles on the 2D decks).
+Nor does it run where F₀ or h lies outside its training ranges (``EnergyModel.outside``): there
+it extrapolates, and an MLP's extrapolation is unbounded below. A lone snow clump compacted
+against a separating wall drove the incremental potential with snow2d.pt from 10.7 to −1.5e10
+in one Newton step and the clump to 7e4 m/s; with NN = ψ on those particles the step converges
+(bench/README.md, "A lone clump against a separating ceiling"). Ψ stays exact at F₀ either way.
 
 μ_s acts where it is needed (``regularize = "plastic"``, the default): on particles whose
 F₀ the return mapping moves (Z(F₀) ≠ F₀). Elsewhere NN = ψ is the exact energy and μ_s would
@@ -172,7 +177,9 @@ class RelaxedEnergy:
         self.regularize = regularize
         self.F0 = self.h = self.L = self.mu = None
         self.yielding = 0
-        self._outside: int | None = 0  # ``outside``, None until asked for
+        #: Yielding particles at the current expansion point whose F₀ or h lies outside the
+        #: network's training ranges (they use NN = ψ).
+        self.outside = 0
         self._plastic: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q, F₀, h)
         self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last evaluation
 
@@ -181,8 +188,8 @@ class RelaxedEnergy:
 
     def expand(self, F0: np.ndarray, state: np.ndarray) -> None:
         """Set the expansion point: h ← state of Z(F₀), the particles the network runs on (Z(F₀)
-        ≠ F₀), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the per-particle μ_s (``regularize =
-        "plastic"``: only where Z(F₀) ≠ F₀)."""
+        ≠ F₀, F₀ and h within its training ranges), L ← ∂NN/∂F(F₀, F₀; h) − G(F₀), and the
+        per-particle μ_s (``regularize = "plastic"``: only where Z(F₀) ≠ F₀)."""
         self.F0 = F0.copy()
         Z, h = F0.copy(), state.copy()
         tau = np.empty_like(F0)
@@ -194,20 +201,12 @@ class RelaxedEnergy:
         if self.network is not None:  # its values belong to the old expansion point
             self._evaluated = None
             q = np.flatnonzero(moved)
+            outside = self.network.outside(self.F0[q], h[q])
+            self.outside = int(np.count_nonzero(outside))
+            q = q[~outside]
             self._plastic = (q, self.F0[q], h[q])
-            self._outside = None
         self.L = np.subtract(self._nn(F0)[1], G, out=G)
         self.mu = np.full(F0.shape[0], self.mu_s) if self.regularize == "all" else moved * self.mu_s
-
-    @property
-    def outside(self) -> int:
-        """How many particles the network runs on at the current expansion point have an F₀
-        or h outside its training ranges (computed when asked: the progress line asks once
-        per frame, the F₀ loop moves the expansion point several times per step)."""
-        if self._outside is None:
-            _, F0, h = self._plastic
-            self._outside = round(self.network.out_of_range(F0, h) * F0.shape[0])
-        return self._outside
 
     def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(NN, ∂NN/∂F) at ``F``: ψ and its stress in one compiled pass, overwritten on the

@@ -874,7 +874,8 @@ class ImplicitIntegrator(ParticleGridStages):
             text += f", robust linear retries {new['robust_solves']}"
         if outside > 0:
             text += (
-                f", WARNING {100 * outside:.2g} % of particles outside the model's training range"
+                f", WARNING {100 * outside:.2g} % of particles outside the model's training range "
+                f"(NN = psi there)"
             )
         return text
 

@@ -245,8 +245,11 @@ class EnergyModel:
         """Fraction of particles whose F₀ principal log-stretches or read hardening columns lie
         outside the training ranges of the metadata."""
         n = F0.shape[0]
-        if n == 0:
-            return 0.0
+        return float(np.count_nonzero(self.outside(F0, h))) / n if n else 0.0
+
+    def outside(self, F0: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """Per particle: F₀'s principal log-stretches or a read hardening column outside the
+        training ranges of the metadata (``(N,)`` bool)."""
         tr = self.metadata.get("training", {})
         lo, hi = tr.get("log_stretch_range", (-math.inf, math.inf))
         slack = RANGE_SLACK * max(1.0, abs(lo), abs(hi))
@@ -258,7 +261,7 @@ class EnergyModel:
                 col = h[:, STATE_FIELDS.index(name)]
                 s = RANGE_SLACK * max(1.0, abs(a), abs(b))
                 bad |= (col < a - s) | (col > b + s)
-        return float(np.count_nonzero(bad)) / n
+        return bad
 
 
 def read_model(path: str | Path) -> tuple[torch.jit.ScriptModule, dict]:

@@ -719,7 +719,7 @@ def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     gradient = network.gradient
     network.gradient = lambda *a: calls.append(a[0].shape[0]) or gradient(*a)
     rng = np.random.default_rng(2)
-    F0 = np.eye(2) + 0.2 * rng.standard_normal((50, 2, 2))
+    F0 = np.eye(2) + 0.02 * rng.standard_normal((50, 2, 2))  # within the model's ranges
     energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
     energy.expand(F0, model.initial_state(50))
     yielding = energy.mu > 0
@@ -748,10 +748,45 @@ def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     assert len(calls) == before + 1
 
 
+def test_outside_its_training_ranges_the_network_gives_way_to_psi(tmp_path):
+    """A yielding particle whose F₀ lies outside the model's log-stretch range uses NN = ψ
+    (the network would extrapolate there), counted in ``outside``; Ψ stays exact at F₀ on
+    every particle."""
+    from pnetsim.constitutive import parse_material
+    from pnetsim.nn import load_energy, random_energy
+
+    model = parse_material("m", SAND, 2)
+    network = load_energy(random_energy(model, tmp_path / "random.pt"), model)
+    rng = np.random.default_rng(2)
+    F0 = np.eye(2) + 0.02 * rng.standard_normal((50, 2, 2))  # within the model's ranges
+    state = model.initial_state(50)
+    energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
+    energy.expand(F0, state)
+    yielding = np.flatnonzero(energy.mu > 0)
+    assert energy.outside == 0 and len(yielding) > 4
+    far = yielding[:3]
+    F0[far] *= 1e3  # log-stretches of about 7: beyond any range
+    energy.expand(F0, state)
+    assert energy.outside == 3
+    outside = network.outside(energy.F0, energy.h)
+    assert set(np.flatnonzero(outside & (energy.mu > 0))) == set(far)
+    F = F0 * (1.0 + 0.01 * rng.standard_normal(F0.shape))
+    _, P = energy.evaluate(F)
+    nn, dnn = model.energy_and_stress(F)  # NN = ψ on the far particles …
+    near = np.setdiff1d(yielding, far)  # … and the network on the other yielding ones
+    nn[near], dnn[near] = network.gradient(F[near], energy.F0[near], energy.h[near])
+    dF = F - energy.F0
+    expected = dnn - energy.L + energy.mu[:, None, None] * dF
+    np.testing.assert_allclose(P, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+    G = model.target_stress(energy.F0, state)
+    _, P0 = energy.evaluate(energy.F0)
+    np.testing.assert_allclose(P0, G, rtol=1e-9, atol=1e-9 * np.abs(G).max())
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_network_newton_matrix_is_the_network_hessian_where_it_runs(tmp_path, dim):
-    """``hessian = "network"``: (∂²NN/∂F²)₊ + μ_s I on the yielding particles, (∂²ψ/∂F²)₊ on
-    the others, where Ψ = ψ."""
+    """``hessian = "network"``: (∂²NN/∂F²)₊ + μ_s I on the yielding particles within the
+    network's ranges, (∂²ψ/∂F²)₊ (+ μ_s I where yielding) on the others, where NN = ψ."""
     from pnetsim.constitutive import parse_material
     from pnetsim.integrators.energy import project_spd
     from pnetsim.nn import load_energy, random_energy
@@ -759,10 +794,10 @@ def test_network_newton_matrix_is_the_network_hessian_where_it_runs(tmp_path, di
     model = parse_material("m", SAND, dim)
     network = load_energy(random_energy(model, tmp_path / "random.pt"), model)
     rng = np.random.default_rng(3)
-    F0 = np.eye(dim) + 0.2 * rng.standard_normal((40, dim, dim))
+    F0 = np.eye(dim) + 0.02 * rng.standard_normal((40, dim, dim))
     energy = RelaxedEnergy(model, mu_s=model.mu, network=network, hessian="network")
     energy.expand(F0, model.initial_state(40))
-    q = energy.mu > 0
+    q = (energy.mu > 0) & ~network.outside(energy.F0, energy.h)  # where the network runs
     assert 0 < q.sum() < 40
     F = F0 + 0.01 * rng.standard_normal(F0.shape)
     expected = model.energy_hessian(F, project=True)

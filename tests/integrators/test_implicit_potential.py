@@ -96,7 +96,8 @@ def test_gradient_is_the_derivative_of_the_objective(dim, material):
 @pytest.mark.mpi
 @pytest.mark.parametrize("dim", [2, 3])
 def test_a_network_energys_gradient_is_the_derivative_of_the_objective(dim, tmp_path):
-    """A PlasticityNet (random weights) on each rank's yielding particles, ψ on the others."""
+    """A PlasticityNet (random weights) on each rank's yielding particles within its training
+    ranges, ψ on the others."""
     from mpi4py import MPI
 
     from pnetsim.constitutive import parse_material
@@ -105,7 +106,8 @@ def test_a_network_energys_gradient_is_the_derivative_of_the_objective(dim, tmp_
     path = random_energy(parse_material("m", SAND, dim), tmp_path / "random.pt")  # per rank
     integ = _integrator(dim, dict(SAND, energy=str(path)))
     (energy,) = integ.potential.energies
-    counts = integ.grid.comm.allreduce(np.array([energy.yielding, len(integ.particles)]), MPI.SUM)
+    local = np.array([energy.yielding - energy.outside, len(integ.particles)])
+    counts = integ.grid.comm.allreduce(local, MPI.SUM)  # the network's particles, all of them
     assert_all_ranks(energy.network is not None and 0 < counts[0] < counts[1], f"{counts}")
     _assert_gradient_is_the_derivative_of_the_objective(integ)
     integ.destroy()
