@@ -136,22 +136,6 @@ def balanced_ranges(grid: Grid, particles: ParticleSet) -> tuple[tuple[int, ...]
     )
 
 
-def regrid(
-    grid: Grid, ranges: tuple[tuple[int, ...], ...], particles: ParticleSet
-) -> tuple[Grid, ParticleSet]:
-    """A grid like ``grid`` (cells, Δx, options prefix) cut at ``ranges``, and the particles
-    migrated to it. ``grid`` is left as it is. Collective."""
-    new = Grid(
-        grid.cells,
-        grid.dx,
-        comm=grid.da.getComm(),
-        options_prefix=grid.options_prefix,
-        ownership_ranges=ranges,
-    )
-    particles, _ = migrate(particles, new)
-    return new, particles
-
-
 def balance(grid: Grid, particles: ParticleSet) -> tuple[Grid, ParticleSet]:
     """The grid with its cuts at the particles' quantiles (same process grid, same options
     prefix) and the particles migrated to it; ``grid`` itself where the cuts do not move or
@@ -161,8 +145,15 @@ def balance(grid: Grid, particles: ParticleSet) -> tuple[Grid, ParticleSet]:
     ranges = balanced_ranges(grid, particles)
     if ranges == grid.ownership_ranges:
         return grid, particles
-    balanced, particles = regrid(grid, ranges, particles)
+    balanced = Grid(
+        grid.cells,
+        grid.dx,
+        comm=grid.da.getComm(),
+        options_prefix=grid.options_prefix,
+        ownership_ranges=ranges,
+    )
     grid.destroy()
+    particles, _ = migrate(particles, balanced)
     return balanced, particles
 
 

@@ -25,14 +25,7 @@ from pnetsim.integrators import Integrator, integrator_class
 from pnetsim.io import GridBlock, ParticleFile, read_checkpoint, write_checkpoint
 from pnetsim.io.rundir import CHECKPOINT_FILE, PARTICLES_FILE, prepare_run_dir
 from pnetsim.particles import ParticleSet
-from pnetsim.partition import (
-    balance,
-    balanced_ranges,
-    imbalance,
-    process_grid,
-    rebalance_threshold,
-    regrid,
-)
+from pnetsim.partition import balance, imbalance, process_grid, rebalance_threshold
 from pnetsim.progress import Progress
 from pnetsim.sampling import sample_particles
 
@@ -102,10 +95,7 @@ class Simulation:
                     "bodies", "the bodies contain no particles (too small for the lattice)"
                 )
         self.grid, particles = balance(self.grid, particles)
-        self.walls = Walls(self.grid, scene.boundary, scene.domain.wall_cells)
-        self.integrator: Integrator = integrator_class(scene.integrator.type).from_scene(
-            scene, self.grid, particles, self.walls
-        )
+        self._build_integrator(particles)
         # Its failure messages name steps counted from the run's start, not the restart's.
         self.integrator.step_index = self.step * self.stepping.substeps
         # Nothing above touches the output directory; from here on, a failure undoes this run's.
@@ -223,28 +213,31 @@ class Simulation:
     def next_output(self) -> float:
         return self.outputs * self.scene.output.interval
 
+    def _build_integrator(self, particles: ParticleSet) -> None:
+        """The walls and the integrator on ``self.grid``. Collective."""
+        scene = self.scene
+        self.walls = Walls(self.grid, scene.boundary, scene.domain.wall_cells)
+        self.integrator: Integrator = integrator_class(scene.integrator.type).from_scene(
+            scene, self.grid, particles, self.walls
+        )
+
     def _rebalance(self) -> str:
         """Where the busiest rank's work exceeds ``rebalance_at`` times the mean, re-cut the
-        grid at the particles' quantiles and rebuild the walls and the integrator on it (the
-        particles carry the state from step to step; ``continue_from`` the run's record).
-        Returns the frame line's note of it, or "". Collective."""
+        grid at the particles' quantiles (``partition.balance``) and rebuild the walls and the
+        integrator on it (the particles carry the state from step to step; ``continue_from``
+        the run's record). Returns the frame line's note of it, or "". Collective."""
         if not self.rebalance_at or self.comm.size == 1:
             return ""
         before = imbalance(self.grid, self.particles)
         if before <= self.rebalance_at:
             return ""
-        ranges = balanced_ranges(self.grid, self.particles)
-        if ranges == self.grid.ownership_ranges:
-            return ""
         previous = self.integrator
-        grid, particles = regrid(self.grid, ranges, previous.particles)
-        previous.destroy()
-        self.grid.destroy()
+        grid, particles = balance(self.grid, previous.particles)
+        if grid is self.grid:  # the cuts are already at the quantiles
+            return ""
+        previous.destroy()  # its vectors held the old grid, which balance destroyed
         self.grid = grid
-        self.walls = Walls(grid, self.scene.boundary, self.scene.domain.wall_cells)
-        self.integrator = integrator_class(self.scene.integrator.type).from_scene(
-            self.scene, grid, particles, self.walls
-        )
+        self._build_integrator(particles)
         self.integrator.continue_from(previous)
         return f"re-cut: busiest rank {before:.2f} -> {imbalance(grid, particles):.2f} x mean"
 
