@@ -385,19 +385,6 @@ def test_a_preconditioner_that_needs_the_matrix_is_refused_matrix_free():
             build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
 
 
-@pytest.mark.parametrize("snes_type", ["newtontr", "newtontrdc"])
-def test_a_trust_region_snes_is_refused_before_any_output(snes_type, tmp_path):
-    """Its steps are cut to the trust radius, and the velocity criterion measures the step: a
-    truncated step would pass for a converged one (the stiff metal fell through its bar)."""
-    with petsc_options(snes_type=snes_type):
-        with pytest.raises(SceneError, match=rf"-snes_type.*{snes_type} truncates Newton steps"):
-            build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
-        out = tmp_path / "run"
-        with pytest.raises(SceneError, match="-snes_type"):
-            Simulation(scene_from_dict(_drop(dt=5e-3)), out, comm=MPI.COMM_SELF)
-        assert not out.exists()
-
-
 @pytest.mark.parametrize("option", ["snes_fd", "snes_fd_color"])
 def test_a_finite_difference_jacobian_is_refused_naming_the_check_to_use(option):
     """pnetsim hands SNES its own Newton matrix after the options are read, which would
@@ -431,6 +418,10 @@ def test_a_nonlinear_preconditioner_is_refused():
             "ngs needs the assembled Newton matrix.*-pnetsim_matrix_free false",
         ),
         ({"snes_type": "vinewtonssls"}, "vinewtonssls is a semismooth method"),
+        # Cut to the trust radius, a step would pass the velocity criterion, which measures
+        # the step, for a converged one (the stiff metal fell through its bar).
+        ({"snes_type": "newtontr"}, "newtontr truncates Newton steps"),
+        ({"snes_type": "newtontrdc"}, "newtontrdc truncates Newton steps"),
     ],
 )
 def test_a_snes_type_the_step_cannot_run_is_refused_before_any_output(options, refused, tmp_path):
