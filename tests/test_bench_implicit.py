@@ -158,7 +158,7 @@ def test_the_parts_benches_get_the_case_with_nn_equal_to_psi():
 @pytest.mark.parametrize("case", ["snow2d", "metal2d_stiff"])
 def test_a_random_network_has_the_architecture_the_scene_ships(case):
     """``--energy random``: the architecture of the model file the scene names (snow2d's 16×2),
-    the default where it names none (metal2d_stiff runs NN = ψ as written)."""
+    the default where it names none (metal2d_stiff's condensed energy names no file)."""
     from pnetsim.config import EnergyConfig
     from pnetsim.nn import load_energy
     from pnetsim.nn.torchscript import DEFAULT_HIDDEN

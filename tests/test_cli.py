@@ -52,6 +52,10 @@ def test_existing_run_is_not_overwritten_without_force(tmp_path):
     ("args", "message"),
     [
         (["--integrator", "implicit", "-pnetsim_hessian", "exact"], "-pnetsim_hessian: must be"),
+        (
+            ["--integrator", "implicit", "-pnetsim_condensed_tangent", "exact"],
+            "-pnetsim_condensed_tangent: must be",
+        ),
         (["--dt", "1"], "integrator.dt: dt = 1 s exceeds the explicit stability limit"),
         (["--end-time", "-1"], "--end-time: must be > 0"),
         (["--integrator", "implicit", "-ksp_type", "cgg"], "Unable to find requested KSP type"),

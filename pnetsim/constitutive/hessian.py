@@ -186,7 +186,7 @@ def _neo_hookean_principal(sig, d, mu, lam, jmin, borden, A, ls, la):
 
 
 @njit(cache=True, inline="always")
-def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
+def _radial_return_principal(sig, d, mu, lam, smin, radius, k, secant, A, ls, la):
     """A, (ls, la) of von Mises's condensed energy W on StVK-Hencky (``VonMises``).
 
     With ``e = dev l``, ``s = ‖e‖``: elastic (Hencky) while ``s ≤ radius``; beyond it the
@@ -194,6 +194,8 @@ def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
     That stress is Hencky's with ``μ' = μβ``, ``λ' = λ + 2μ(1 − β)/d`` (β = g/s), so the pair
     eigenvalues (first derivatives only) are Hencky's with (μ', λ'); the log-space tangent
     adds ``2μ(k − β) e eᵀ/s²`` to theirs, i.e. ``Aᵢⱼ += 2μ(k − β) eᵢeⱼ/(s² sᵢsⱼ)`` signed.
+    ``secant`` leaves that term out: Hencky's Hessian with (μ', λ'), the secant modulus 2μβ
+    in every deviatoric direction, radial too (``radial.py``, "Secant tangent").
     """
     _, l0, i0, g0 = _hencky_axis(sig, 0, d, smin)
     _, l1, i1, g1 = _hencky_axis(sig, 1, d, smin)
@@ -206,6 +208,8 @@ def _radial_return_principal(sig, d, mu, lam, smin, radius, k, A, ls, la):
         return
     beta = (radius + k * (s - radius)) / s
     _hencky_principal(sig, d, mu * beta, lam + 2.0 * mu * (1.0 - beta) / d, smin, A, ls, la)
+    if secant:
+        return
     w = 2.0 * mu * (k - beta) / (s * s)
     # fᵢ = eᵢ ∂lᵢ/∂σᵢ = eᵢ sgn σᵢ / |σᵢ| (0 on a clamped axis, where lᵢ is constant).
     f = (e[0] * g0 * i0, e[1] * g1 * i1, e[2] * g2 * i2)
@@ -441,18 +445,18 @@ def energy_hessian_batch(F, out, code, mu, lam, smin, jmin, project) -> None:
 
 
 @njit(cache=True)
-def radial_return_hessian_batch(F, radius, k, out, mu, lam, smin, project):
+def radial_return_hessian_batch(F, radius, k, out, mu, lam, smin, project, secant):
     """out[q] ← ∂²W/∂F² of von Mises's condensed energy (``_radial_return_principal``) with
-    yield radius ``radius[q]`` (log strain) and hardening ratio ``k``, PSD-projected if
-    ``project``. Scratch is allocated once per call."""
+    yield radius ``radius[q]`` (log strain) and hardening ratio ``k``, or its secant form
+    (``secant``), PSD-projected if ``project``. Scratch is allocated once per call."""
     U, V, A, W, sig, ls, la, M, T = _scratch()
     if F.shape[1] == 2:
         for q in range(F.shape[0]):
             r = _svd_2d(F, q, sig)
-            _radial_return_principal(sig, 2, mu, lam, smin, radius[q], k, A, ls, la)
+            _radial_return_principal(sig, 2, mu, lam, smin, radius[q], k, secant, A, ls, la)
             _finish_2d(r, A, ls, la, project, out, q)
     else:
         for q in range(F.shape[0]):
             _load_svd3(F, q, U, V, sig)
-            _radial_return_principal(sig, 3, mu, lam, smin, radius[q], k, A, ls, la)
+            _radial_return_principal(sig, 3, mu, lam, smin, radius[q], k, secant, A, ls, la)
             _finish_3d(project, U, V, A, W, ls, la, M, T, out, q)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 from numba import njit
@@ -37,6 +38,9 @@ from pnetsim.constitutive.radial import radial_energy, radial_hessian
 from pnetsim.constitutive.svd import svd, svd2, svd3_row
 
 SQRT_2_3 = math.sqrt(2.0 / 3.0)
+#: The Newton matrix of von Mises's condensed energy: its consistent tangent or the secant one.
+CondensedTangent = Literal["consistent", "secant"]
+CONDENSED_TANGENTS: tuple[str, ...] = ("consistent", "secant")
 #: Cam-Clay's floor on the consolidation pressure, p₀ = κ(P0_FLOOR + sinh(ξ max(−log J_p, 0)))
 #: (Wolper et al. 2019, eq. 27).
 P0_FLOOR = 1e-5
@@ -393,13 +397,21 @@ class VonMises(StVKHencky):
         return piola_from_kirchhoff(tau, F)
 
     def condensed_hessian(
-        self, F: np.ndarray, state: np.ndarray, project: bool = True
+        self,
+        F: np.ndarray,
+        state: np.ndarray,
+        project: bool = True,
+        tangent: CondensedTangent = "consistent",
     ) -> np.ndarray:
         """∂²W/∂F², ``(N, d², d²)`` (F row-major), each block PSD-projected if ``project``:
-        the consistent tangent of the radial return."""
+        the consistent tangent of the radial return, or (``tangent = "secant"``) the secant
+        one, whose deviatoric curvature beyond the yield radius is 2μβ along the flow
+        direction too (``pnetsim.constitutive.radial``, "Secant tangent")."""
         check_batch(F, self.dim)
+        if tangent not in CONDENSED_TANGENTS:
+            raise ValueError(f"tangent must be one of {CONDENSED_TANGENTS}, got {tangent!r}")
         r, k = self._radial_constants(state)
-        return radial_hessian(F, r, k, self._mu, self._lam, project)
+        return radial_hessian(F, r, k, self._mu, self._lam, project, tangent == "secant")
 
     def yield_function(self, F: np.ndarray, state: np.ndarray) -> np.ndarray:
         """``y = ‖dev τ‖ − sqrt(2/3) σ_Y(q)`` (Pa)."""

@@ -13,7 +13,19 @@ closest-point projection, so ∂W_r/∂F = G(F) (Ortiz & Stainier 1999; ``VonMis
 Drucker-Prager's cone radius depends on tr l (non-associative flow): no radius makes W_r
 its potential.
 
-Hessian: ``hessian.radial_return_hessian_batch`` (compiled, optionally PSD-projected).
+Hessian: ``hessian.radial_return_hessian_batch`` (compiled, optionally PSD-projected), the
+consistent tangent or the secant one.
+
+Secant tangent. Beyond the radius W_r's consistent tangent has deviatoric curvature 2μk along
+e (none for perfect plasticity) and 2μβ across it, β = g(s)/s, while inside it is 2μ. A Newton
+step from a plastic particle whose radial curvature is about 0 overshoots, and one that
+crosses the surface meets 2μ: at E = 1e10 and Δt = 1e-2 (h = ρΔx²/Δt² = 153 Pa) the line
+search cut every step and Newton stalled at every Δt tried (bench/README.md). The secant
+tangent puts 2μβ on e too: Hencky's Hessian with (μβ, λ + 2μ(1 − β)/d). As a function of s²
+the deviatoric part μ h(s) is concave beyond the radius (dh/d(s²) = β falls with s), so the
+quadratic with that curvature at e_k lies above it in e, touching at e_k: the half-quadratic
+majorizer of Huber-like penalties (Geman & Reynolds 1992; IRLS), whose minimizing steps do
+not overshoot the surface.
 """
 
 from __future__ import annotations
@@ -36,9 +48,16 @@ def radial_energy(F: np.ndarray, radius: np.ndarray, k: float, mu: float, lam: f
 
 
 def radial_hessian(
-    F: np.ndarray, radius: np.ndarray, k: float, mu: float, lam: float, project: bool = True
+    F: np.ndarray,
+    radius: np.ndarray,
+    k: float,
+    mu: float,
+    lam: float,
+    project: bool = True,
+    secant: bool = False,
 ) -> np.ndarray:
-    """∂²W_r/∂F², ``(N, d², d²)`` (F row-major), each block PSD-projected if ``project``."""
+    """∂²W_r/∂F², ``(N, d², d²)`` (F row-major), or its secant form (``secant``, the module's
+    docstring), each block PSD-projected if ``project``."""
     from pnetsim.constitutive.hessian import radial_return_hessian_batch
 
     dd = F.shape[1] * F.shape[1]
@@ -52,5 +71,6 @@ def radial_hessian(
         lam,
         SIGMA_MIN,
         bool(project),
+        bool(secant),
     )
     return out

@@ -2,7 +2,7 @@
 
 - Elastic materials: Ψ = ψ(F), the material's own hyperelastic energy (exact Newton).
 - von Mises with ``energy = "condensed"``: Ψ = W(F; qⁿ), the exact potential of one radial
-  return (``CondensedEnergy``): exact Newton on the plastic step, no F₀ loop.
+  return (``CondensedEnergy``): Newton on the plastic step itself, no F₀ loop.
 - Plastic materials: the relaxed energy, locally exact at the expansion point F₀
   (Li et al. 2022, "PlasticityNet"):
 
@@ -43,6 +43,7 @@ import numba as nb
 import numpy as np
 
 from pnetsim.constitutive.model import ConstitutiveModel, piola_from_kirchhoff
+from pnetsim.constitutive.plasticity import CondensedTangent
 
 HessianKind = Literal["elastic", "network"]
 #: Arrays (Ψ, ∂Ψ/∂F) an energy evaluation writes into, or None for new ones.
@@ -128,13 +129,14 @@ class ElasticEnergy:
 class CondensedEnergy:
     """Ψ(F) = W(F; qⁿ), the condensed energy of one radial return (``energy = "condensed"``,
     von Mises only: ``VonMises.condensed_energy``). ∂W/∂F = G(F) exactly, so the minimizer is
-    the plastic step itself: no expansion point, no μ_s, no F₀ loop; the Newton matrix is the
-    consistent tangent, PSD-projected."""
+    the plastic step itself: no expansion point, no μ_s, no F₀ loop. The Newton matrix is the
+    secant tangent (``tangent = "secant"``, the default) or the consistent one, PSD-projected
+    (``pnetsim.constitutive.radial``, "Secant tangent")."""
 
     relaxed = False
 
-    def __init__(self, model) -> None:
-        self.model = model
+    def __init__(self, model, tangent: CondensedTangent = "secant") -> None:
+        self.model, self.tangent = model, tangent
         self.state: np.ndarray | None = None
 
     def begin(self, state: np.ndarray) -> None:
@@ -153,7 +155,7 @@ class CondensedEnergy:
         return _into(values, out)
 
     def hessian(self, F: np.ndarray) -> np.ndarray:
-        return self.model.condensed_hessian(F, self.state, project=True)
+        return self.model.condensed_hessian(F, self.state, project=True, tangent=self.tangent)
 
 
 class RelaxedEnergy:

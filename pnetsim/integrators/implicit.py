@@ -56,6 +56,7 @@ from pnetsim.assembly.system import ActiveSystem
 from pnetsim.boundary import Walls
 from pnetsim.config import EnergyConfig, InitialGuess, IntegratorConfig, Scene
 from pnetsim.constitutive.model import ConstitutiveModel
+from pnetsim.constitutive.plasticity import CONDENSED_TANGENTS
 from pnetsim.errors import PnetsimError, SceneError, SimulationError
 from pnetsim.grid import Grid
 from pnetsim.integrators.anderson import Anderson
@@ -71,6 +72,9 @@ _KR = PETSc.KSP.ConvergedReason
 KSP_REASONS = {v: k for k, v in vars(_KR).items() if isinstance(v, int) and not k.startswith("_")}
 #: Which per-particle Hessian the Newton matrix uses for network energies (PETSc option).
 HESSIAN_OPTION = "pnetsim_hessian"
+#: The Newton matrix of von Mises's condensed energies: ``secant`` or ``consistent`` (PETSc
+#: option; ``CondensedEnergy``).
+CONDENSED_TANGENT_OPTION = "pnetsim_condensed_tangent"
 #: Print each F₀ iteration's largest velocity change on rank 0 (PETSc option, like -snes_monitor).
 MONITOR_OPTION = "pnetsim_fixed_point_monitor"
 #: Build the Hessian and its preconditioner once per time step, at the first Newton iteration,
@@ -338,9 +342,16 @@ class ImplicitIntegrator(ParticleGridStages):
         hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")
         if hessian not in ("elastic", "network"):
             raise SceneError(f"-{HESSIAN_OPTION}", f"must be elastic or network, got {hessian!r}")
+        tangent = PETSc.Options().getString(CONDENSED_TANGENT_OPTION, "secant")
+        if tangent not in CONDENSED_TANGENTS:
+            raise SceneError(
+                f"-{CONDENSED_TANGENT_OPTION}", f"must be secant or consistent, got {tangent!r}"
+            )
         for e in self.energies:
             if e.relaxed:
                 e.hessian_kind = hessian
+            elif isinstance(e, CondensedEnergy):
+                e.tangent = tangent
         self._monitor = option_bool(MONITOR_OPTION, False)
         return snes
 

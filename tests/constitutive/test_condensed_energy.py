@@ -76,6 +76,45 @@ def test_hessian_is_consistent_tangent(d: int, hardening: float) -> None:
     assert np.allclose(np.linalg.eigvalsh(Hp), np.maximum(w, 0.0), atol=1e-9 * np.abs(H).max())
 
 
+def hencky_stress(F: np.ndarray, mu: float, lam: float) -> np.ndarray:
+    """StVK-Hencky's P(F) with Lamé parameters (μ, λ): one model per call."""
+    E_ = mu * (3.0 * lam + 2.0 * mu) / (lam + mu)
+    return StVKHencky(E_, lam / (2.0 * (lam + mu)), RHO, F.shape[1]).first_piola(F)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("hardening", [0.0, 0.5 * E])
+def test_secant_tangent_is_hencky_with_the_secant_moduli(d: int, hardening: float) -> None:
+    """Beyond the yield radius the secant tangent is the derivative of Hencky's stress with
+    μ' = μβ, λ' = λ + 2μ(1 − β)/d, β = g(s)/s frozen at F (which gives G(F) there); inside,
+    the consistent tangent. It drops exactly the rank-one term 2μ(k − β) e eᵀ/s² of the
+    consistent tangent: it differs from it on every plastic particle."""
+    m = model(d, hardening)
+    F, state = batch(d, seed=7)
+    H = m.condensed_hessian(F, state, project=False, tangent="secant")
+    Hc = m.condensed_hessian(F, state, project=False)
+    beyond = m.yield_function(F, state) > 0
+    assert 10 <= beyond.sum() < F.shape[0]
+    assert np.array_equal(H[~beyond], Hc[~beyond])
+    mu, lam = m.mu, m.lam
+    r, k = m._radial_constants(state)
+    logs = np.log(np.abs(np.linalg.svd(F, compute_uv=False)))
+    s = np.linalg.norm(logs - logs.mean(axis=1, keepdims=True), axis=1)
+    beta = (r + k * (s - r)) / s
+    P = m.condensed_stress(F, state)
+    for q in np.flatnonzero(beyond):
+        mu_q, lam_q = mu * beta[q], lam + 2.0 * mu * (1.0 - beta[q]) / d
+        Fq = F[q : q + 1]
+        assert np.allclose(hencky_stress(Fq, mu_q, lam_q), P[q], rtol=1e-10, atol=1e-10 * E)
+        Hfd = fd_of(lambda G, a=mu_q, b=lam_q: hencky_stress(G, a, b), Fq, 1e-7)[0]
+        assert np.max(np.abs(H[q] - Hfd)) < 1e-6 * np.abs(H[q]).max()
+        assert np.abs(H[q] - Hc[q]).max() > 1e-3 * np.abs(Hc[q]).max()
+    Hp = m.condensed_hessian(F, state, tangent="secant")
+    assert np.linalg.eigvalsh(Hp).min() >= -1e-12 * np.abs(Hp).max()
+    with pytest.raises(ValueError, match="tangent"):
+        m.condensed_hessian(F, state, tangent="exact")
+
+
 @pytest.mark.parametrize("d", [2, 3])
 def test_elastic_inside_the_yield_surface(d: int) -> None:
     m, hencky = model(d, 0.0), StVKHencky(E, NU, RHO, d)

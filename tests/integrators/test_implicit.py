@@ -897,6 +897,44 @@ def test_condensed_von_mises_is_the_f0_loop_fixed_point_in_one_solve():
     condensed.destroy()
 
 
+def test_the_secant_tangent_carries_a_stiff_impact_the_consistent_one_crawls_through():
+    """E = 1e10 at Δt = 1e-2 (the inertia h = ρΔx²/Δt² is 1e-7 of the stiffness): a ball
+    lands on a von Mises bar with energy = "condensed". Both Newton matrices minimize the same
+    W, so the particles end where they do alike; the consistent tangent's zero radial curvature
+    on plastic particles makes the line search cut its steps (bench/README.md: at full scale it
+    stalled at every Δt tried), the secant one (the default) takes about full steps."""
+    metal = METAL | {"E": 1e10, "yield_stress": 8e4, "hardening_modulus": 0.0}
+    ball = {"elasticity": "stvk_hencky", "E": 1e10, "nu": 0.3, "rho": 2000.0}
+    data = scene_dict(
+        2,
+        materials={"m": metal | {"energy": "condensed"}, "ball": ball},
+        boundary={"default": "separate", "y_min": "sticky"},
+        bodies=[
+            _box(2, [0.2, 3 / 32], [0.8, 0.25]),
+            {"shape": "sphere", "material": "ball", "center": [0.5, 0.25 + 0.1 + 1 / 32],
+             "radius": 0.1, "velocity": [0.0, -2.0]},
+        ],
+        integrator={"dt": 1e-2, "type": "implicit", "tolerance": 1e-3},
+        time={"end": 0.1},
+    )  # fmt: skip
+    runs = {}
+    for tangent in ("secant", "consistent"):
+        with petsc_options(pnetsim_condensed_tangent=tangent, **ASSEMBLED):
+            scene, imp = build(data, comm=MPI.COMM_SELF)
+            for _ in range(3):  # the ball lands, dents the bar and stops
+                imp.step(scene.integrator.dt)
+            counts = dict(imp.stats) | imp.potential.evaluations
+            runs[tangent] = gather_by_id(imp.particles, MPI.COMM_SELF), counts
+            imp.destroy()
+    (a, secant), (b, consistent) = runs["secant"], runs["consistent"]
+    assert a["state"][:, 1].max() > 10 * 8e4 / 1e10  # plastic strain ≫ σ_Y/E
+    assert np.abs(a["v"]).max() < 1e-2  # the ball stopped (it came in at 2 m/s)
+    assert np.abs(a["x"] - b["x"]).max() < 1e-2 * scene.domain.dx
+    assert secant["cutbacks"] == consistent["cutbacks"] == 0
+    assert 2 * secant["newton"] < consistent["newton"]
+    assert secant["objective"] <= 2.5 * secant["newton"] < consistent["objective"] / 1.5
+
+
 @pytest.mark.parametrize("nesting", ["solve", "newton"])
 @pytest.mark.parametrize("anderson", [0, 5])
 def test_designs_reach_the_same_step(nesting, anderson):
