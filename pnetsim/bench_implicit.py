@@ -73,7 +73,9 @@ class BenchCase(NamedTuple):
     explicit steps, a factor on the scene's Δx (``sand2d_coarse``, ``sand2d_fine``: the KSP
     iterations at three resolutions) and one on every material's E and yield stress
     (``metal2d_e3``, ``metal2d_e10``, ``metal3d_e10``, ``metal3d_e100``: the same yield strain
-    at a higher implicit CFL number, where the matrix-free default ends)."""
+    at a higher implicit CFL number, where the matrix-free default ends). ``warm_up_on_copy``:
+    the warm-up step runs on a copy of the particles, so the timed steps start from the
+    scene's first (metal2d_stiff: its first step is the impact, the costliest)."""
 
     path: str
     dt: float
@@ -81,13 +83,14 @@ class BenchCase(NamedTuple):
     explicit_steps: int
     dx_factor: float = 1.0
     stiffness: float = 1.0
+    warm_up_on_copy: bool = False
 
 
 SCENES = {
     "sand2d": BenchCase("runs/sand2d.toml", 1e-3, 40, 200),
     "snow2d": BenchCase("runs/snow2d.toml", 1e-3, 40, 200),
     "snow2d_impact": BenchCase("runs/snow2d.toml", 1e-3, 100, 200),
-    "metal2d_stiff": BenchCase("runs/metal2d_stiff.toml", 1e-2, 10, 200),
+    "metal2d_stiff": BenchCase("runs/metal2d_stiff.toml", 1e-2, 10, 200, warm_up_on_copy=True),
     "metal2d": BenchCase("runs/metal2d.toml", 1e-3, 20, 200),
     "metal2d_e3": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=3.0),
     "metal2d_e10": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=10.0),
@@ -218,6 +221,24 @@ def random_like(model, config) -> Path:
     )
 
 
+def warm_up_on_copy(scene, grid, particles, walls, dt: float):
+    """One implicit step on a copy of ``particles`` (compilation, the solvers' first set-up),
+    which it leaves untouched, so that a timed integrator built after it starts from their
+    state. Returns the stepped copy. Collective."""
+    import numpy as np
+
+    from pnetsim.integrators import ImplicitIntegrator
+
+    warm = ImplicitIntegrator.from_scene(
+        scene, grid, particles.take(np.arange(len(particles))), walls
+    )
+    try:
+        warm.step(dt)
+        return warm.particles
+    finally:
+        warm.destroy()
+
+
 def _worker(
     case: str, steps: int | None, energy: str | None, sets: list[str], petsc_args: list[str]
 ) -> None:
@@ -291,19 +312,26 @@ def _worker(
     explicit.destroy()
 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t_implicit, failure = float("nan"), None
+    if c.warm_up_on_copy:  # before the timed integrator exists: their peaks do not add up
+        try:
+            warm_up_on_copy(scene, grid, particles, walls, dt_implicit)
+        except SimulationError as exc:
+            failure = str(exc)
     implicit = ImplicitIntegrator.from_scene(scene, grid, particles, walls)
     evals0, rebuilds0 = dict(implicit.potential.evaluations), 0
     yield0 = dict(implicit.potential.yielding)
     try:
-        implicit.step(dt_implicit)  # warm-up: compilation, first GAMG set-up
-        implicit.stats.update(dict.fromkeys(implicit.stats, 0))
-        implicit.contraction.clear()
-        implicit.fixed_point_counts.clear()
-        evals0 = dict(implicit.potential.evaluations)
-        yield0 = dict(implicit.potential.yielding)
-        rebuilds0 = implicit.system.rebuilds
-        t_implicit = timed(implicit, dt_implicit, n_implicit, 0)
-        failure = None
+        if failure is None and not c.warm_up_on_copy:
+            implicit.step(dt_implicit)  # warm-up: compilation, first GAMG set-up
+            implicit.stats.update(dict.fromkeys(implicit.stats, 0))
+            implicit.contraction.clear()
+            implicit.fixed_point_counts.clear()
+            evals0 = dict(implicit.potential.evaluations)
+            yield0 = dict(implicit.potential.yielding)
+            rebuilds0 = implicit.system.rebuilds
+        if failure is None:
+            t_implicit = timed(implicit, dt_implicit, n_implicit, 0)
     except SimulationError as exc:  # a design that cannot converge is a result, not a crash
         t_implicit, failure = float("nan"), str(exc)
     s = implicit.stats

@@ -17,6 +17,7 @@ from pnetsim.bench_implicit import (
     random_like,
     split_worker_output,
     summarize_runs,
+    warm_up_on_copy,
 )
 from pnetsim.errors import PnetsimError, worker_reason
 
@@ -263,3 +264,31 @@ def test_a_failed_explicit_bench_worker_is_one_line_too():
     ]
     with pytest.raises(PnetsimError, match=r"exit status 3, last line: no such case: 9d; rerun"):
         _launch(crash)
+
+
+def test_the_warm_up_on_a_copy_leaves_the_timed_particles_at_their_first_step():
+    """metal2d_stiff's warm-up runs on a copy (its first step is the impact, which the timed
+    steps must include): the particles the timed integrator gets are untouched, and the copy
+    did step (a falling block moved)."""
+    import numpy as np
+    from conftest import scene_dict
+    from mpi4py import MPI
+
+    from pnetsim.boundary import Walls
+    from pnetsim.config import scene_from_dict
+    from pnetsim.sampling import sample_particles
+    from pnetsim.simulation import grid_for_scene
+
+    assert SCENES["metal2d_stiff"].warm_up_on_copy
+    assert not any(c.warm_up_on_copy for k, c in SCENES.items() if k != "metal2d_stiff")
+    data = scene_dict(2, integrator={"type": "implicit", "dt": 1e-3})
+    data["bodies"][0]["velocity"] = [0.0, -1.0]
+    scene = scene_from_dict(data)
+    grid = grid_for_scene(scene, MPI.COMM_SELF)
+    particles, _ = sample_particles(scene, grid)
+    walls = Walls(grid, scene.boundary, scene.domain.wall_cells)
+    x, v = particles.x.copy(), particles.v.copy()
+    stepped = warm_up_on_copy(scene, grid, particles, walls, 1e-3)
+    assert np.array_equal(particles.x, x) and np.array_equal(particles.v, v)
+    assert np.abs(stepped.x - x).max() > 1e-4  # 1 m/s for 1 ms
+    grid.destroy()
