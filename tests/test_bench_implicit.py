@@ -106,12 +106,12 @@ def test_the_table_names_a_run_that_warned_it_is_not_faithful(monkeypatch, capsy
         "ksp_per_newton": 6.5, "objective_per_newton": 2.0, "contraction": 0.67,
         "yielding": 1.0, "cutbacks": 0, "bytes_per_particle": 3e3, "rebuilds": 1,
         "implicit_cfl": 9.4e3, "matrix_free": False, "stages": {}, "solver_output": "",
-        "warning": "step 1: the F0 tolerance (0.005 x 2.1 m/s) allows a strain error of 0.027",
+        "warning": "step 1: the implicit tolerance (0.005 x 2.1 m/s) allows a strain error",
     }  # fmt: skip
     monkeypatch.setattr(bench, "_launch", lambda *args: dict(record))
     bench.run_implicit_benchmark(("metal2d_stiff",))
     out = capsys.readouterr().out
-    assert "  metal2d_stiff warned: step 1: the F0 tolerance (0.005 x 2.1 m/s)" in out
+    assert "  metal2d_stiff warned: step 1: the implicit tolerance (0.005 x 2.1 m/s)" in out
     record["warning"] = None
     bench.run_implicit_benchmark(("metal2d_stiff",))
     assert "warned" not in capsys.readouterr().out

@@ -590,20 +590,23 @@ class ImplicitIntegrator(ParticleGridStages):
         more than a material's yield strain ε_y = σ_Y/E: a nodal velocity error of vtol across
         one cell is a strain error of vtol Δt / Δx per step, which the return mapping turns
         into plastic flow (or, volumetric, stored energy) that is the solver's, not the
-        material's. runs/experiments/README.md (metal2d_stiff): at E = 1e10 the implicit runs
-        sank or bounced where the explicit one stopped. vtol is global: no communication."""
+        material's. A bound, not a measurement: runs/experiments/README.md (metal2d_stiff): at
+        E = 1e10 the F₀ loop's runs sank or bounced where the explicit one stopped, and the
+        condensed energy's run at tolerance 1e-3 warns and matches it within 1 Δx. vtol is
+        global: no communication."""
         strain = self._vtol * dt / self.grid.dx
         for model in self.models:
             yield_strain = model.yield_strain()
             if yield_strain is None or strain <= yield_strain:
                 continue
             warning = (
-                f"step {self.step_index + 1}: the F0 tolerance "
+                f"step {self.step_index + 1}: the implicit tolerance "
                 f"({self.settings.tolerance:g} x {self._vtol / self.settings.tolerance:.3g}"
-                f" m/s) allows a strain error of {strain:.2g} per step, "
+                f" m/s) allows a strain error of up to {strain:.2g} per step, "
                 f"{strain / yield_strain:.3g} times the yield strain sigma_Y/E = "
-                f"{yield_strain:.2g} of material {model.name!r}: its plastic flow would be "
-                f"the solver's error; tighten [integrator] tolerance or dt"
+                f"{yield_strain:.2g} of material {model.name!r}: where a step errs that much, "
+                f"its plastic flow is the solver's error; check the run against one at a "
+                f"tighter [integrator] tolerance or dt"
             )
             self.tolerance_warnings.append(warning)
             if self.grid.comm.rank == 0:
