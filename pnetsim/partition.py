@@ -37,6 +37,7 @@ from pnetsim.errors import OptionsError
 from pnetsim.grid import STENCIL_WIDTH, Grid
 from pnetsim.migration import migrate
 from pnetsim.particles import ParticleSet
+from pnetsim.petsc_options import option_choice
 
 PARTITION_OPTION = "pnetsim_partition"
 PARTITIONS = ("particles", "uniform")
@@ -86,12 +87,7 @@ def process_grid(scene: Scene, ranks: int) -> list[int]:
 
 def partition_choice() -> str:
     """The value of ``-pnetsim_partition`` (default ``particles``); any other is an error."""
-    value = PETSc.Options().getString(PARTITION_OPTION, PARTITIONS[0])
-    if value not in PARTITIONS:
-        raise OptionsError(
-            f"-{PARTITION_OPTION}: must be one of {', '.join(PARTITIONS)}, got {value!r}"
-        )
-    return value
+    return option_choice(PARTITION_OPTION, PARTITIONS)
 
 
 def balanced_counts(cost: np.ndarray, parts: int, min_width: int = STENCIL_WIDTH) -> np.ndarray:

@@ -44,6 +44,15 @@ def configure(call: Callable[[], object], what: str, hint: str) -> None:
         ) from None
 
 
+def option_choice(name: str, choices: tuple[str, ...], default: str | None = None) -> str:
+    """The PETSc option ``-name``, one of ``choices`` (``default``, or the first choice, where it
+    is not set); any other value is an ``OptionsError`` naming the option and the value."""
+    value = PETSc.Options().getString(name, choices[0] if default is None else default)
+    if value not in choices:
+        raise OptionsError(f"-{name}: must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
 def option_bool(name: str, default: bool) -> bool:
     """The logical PETSc option ``-name`` (PETSc's spellings: true/false, yes/no, on/off, 1/0;
     given bare, true), ``default`` where it is not set; any other value is an ``OptionsError``

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from numba import njit
@@ -40,7 +40,7 @@ from pnetsim.constitutive.svd import svd, svd2, svd3_row
 SQRT_2_3 = math.sqrt(2.0 / 3.0)
 #: The Newton matrix of von Mises's condensed energy: its consistent tangent or the secant one.
 CondensedTangent = Literal["consistent", "secant"]
-CONDENSED_TANGENTS: tuple[str, ...] = ("consistent", "secant")
+CONDENSED_TANGENTS: tuple[str, ...] = get_args(CondensedTangent)
 #: Cam-Clay's floor on the consolidation pressure, p₀ = κ(P0_FLOOR + sinh(ξ max(−log J_p, 0)))
 #: (Wolper et al. 2019, eq. 27).
 P0_FLOOR = 1e-5

@@ -37,7 +37,7 @@ method).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numba as nb
 import numpy as np
@@ -46,6 +46,7 @@ from pnetsim.constitutive.model import ConstitutiveModel, piola_from_kirchhoff
 from pnetsim.constitutive.plasticity import CondensedTangent
 
 HessianKind = Literal["elastic", "network"]
+HESSIAN_KINDS: tuple[str, ...] = get_args(HessianKind)
 #: Arrays (Ψ, ∂Ψ/∂F) an energy evaluation writes into, or None for new ones.
 Outputs = tuple[np.ndarray, np.ndarray] | None
 Regularize = Literal["plastic", "all"]

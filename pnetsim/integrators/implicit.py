@@ -61,10 +61,15 @@ from pnetsim.errors import PnetsimError, SceneError, SimulationError
 from pnetsim.grid import Grid
 from pnetsim.integrators.anderson import Anderson
 from pnetsim.integrators.base import ParticleGridStages, count_outside
-from pnetsim.integrators.energy import CondensedEnergy, ElasticEnergy, RelaxedEnergy
+from pnetsim.integrators.energy import (
+    HESSIAN_KINDS,
+    CondensedEnergy,
+    ElasticEnergy,
+    RelaxedEnergy,
+)
 from pnetsim.integrators.potential import IncrementalPotential
 from pnetsim.particles import ParticleSet
-from pnetsim.petsc_options import configure, option_bool, petsc_reason
+from pnetsim.petsc_options import configure, option_bool, option_choice, petsc_reason
 
 _R = PETSc.SNES.ConvergedReason
 REASONS = {v: k for k, v in vars(_R).items() if isinstance(v, int) and not k.startswith("_")}
@@ -339,14 +344,8 @@ class ImplicitIntegrator(ParticleGridStages):
             if not opts.hasName(f"{ksp.getOptionsPrefix() or ''}ksp_norm_type"):
                 ksp.setNormType(MATRIX_FREE_NORM)
         snes.setConvergenceTest(self._converged)
-        hessian = PETSc.Options().getString(HESSIAN_OPTION, "elastic")
-        if hessian not in ("elastic", "network"):
-            raise SceneError(f"-{HESSIAN_OPTION}", f"must be elastic or network, got {hessian!r}")
-        tangent = PETSc.Options().getString(CONDENSED_TANGENT_OPTION, "secant")
-        if tangent not in CONDENSED_TANGENTS:
-            raise SceneError(
-                f"-{CONDENSED_TANGENT_OPTION}", f"must be secant or consistent, got {tangent!r}"
-            )
+        hessian = option_choice(HESSIAN_OPTION, HESSIAN_KINDS)
+        tangent = option_choice(CONDENSED_TANGENT_OPTION, CONDENSED_TANGENTS, "secant")
         for e in self.energies:
             if e.relaxed:
                 e.hessian_kind = hessian
