@@ -129,6 +129,7 @@ class ActiveSystem:
         mesh = np.meshgrid(*reversed(axes), indexing="ij")  # z, y, x
         self._owned_xyz = np.stack([m.ravel() for m in reversed(mesh)], axis=1)
         self._owned_in_ghost = (self._owned_xyz - self.origin) @ self.strides
+        self.n_nodes = self.n_local = 0  # nothing numbered before the first ``update``
         self.mat: PETSc.Mat | None = None
         self._slots: SlotExchange | None = None
         self._key: tuple[np.ndarray, np.ndarray] | None = None

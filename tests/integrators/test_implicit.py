@@ -1140,6 +1140,16 @@ def test_a_tolerance_looser_than_the_yield_strain_is_a_warning(E, warns, capfd):
     sand.destroy()
 
 
+def test_an_integrator_that_has_not_stepped_counts_no_dofs():
+    """What the bench records when a warm-up on a copy failed before the timed integrator
+    numbered its nodes (it raised AttributeError there)."""
+    scene, imp = build(_drop(), comm=MPI.COMM_SELF)
+    assert imp.system.n_nodes == 0 and imp.system.n_local == 0
+    imp.step(scene.integrator.dt)
+    assert imp.system.n_nodes > 0
+    imp.destroy()
+
+
 def test_a_missing_model_file_is_refused_before_any_output(tmp_path):
     data = _column()
     data["materials"]["m"] = dict(SAND, energy="no_such_model.pt")
