@@ -131,12 +131,14 @@ class CondensedEnergy:
     """Ψ(F) = W(F; qⁿ), the condensed energy of one radial return (``energy = "condensed"``,
     von Mises only: ``VonMises.condensed_energy``). ∂W/∂F = G(F) exactly, so the minimizer is
     the plastic step itself: no expansion point, no μ_s, no F₀ loop. The Newton matrix is the
-    secant tangent (``tangent = "secant"``, the default) or the consistent one, PSD-projected
-    (``pnetsim.constitutive.radial``, "Secant tangent")."""
+    secant tangent (``tangent = "secant"``, ``DEFAULT_TANGENT``) or the consistent one,
+    PSD-projected (``pnetsim.constitutive.radial``, "Secant tangent")."""
 
     relaxed = False
+    #: The consistent tangent stalls Newton on the stiff metal at every Δt (bench/README.md).
+    DEFAULT_TANGENT: CondensedTangent = "secant"
 
-    def __init__(self, model, tangent: CondensedTangent = "secant") -> None:
+    def __init__(self, model, tangent: CondensedTangent = DEFAULT_TANGENT) -> None:
         self.model, self.tangent = model, tangent
         self.state: np.ndarray | None = None
 

@@ -345,7 +345,9 @@ class ImplicitIntegrator(ParticleGridStages):
                 ksp.setNormType(MATRIX_FREE_NORM)
         snes.setConvergenceTest(self._converged)
         hessian = option_choice(HESSIAN_OPTION, HESSIAN_KINDS)
-        tangent = option_choice(CONDENSED_TANGENT_OPTION, CONDENSED_TANGENTS, "secant")
+        tangent = option_choice(
+            CONDENSED_TANGENT_OPTION, CONDENSED_TANGENTS, CondensedEnergy.DEFAULT_TANGENT
+        )
         for e in self.energies:
             if e.relaxed:
                 e.hessian_kind = hessian
