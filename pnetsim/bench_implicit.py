@@ -344,6 +344,9 @@ def _worker(
     grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0  # KiB on Linux
     memory = comm.allreduce(1024.0 * grown, op=MPI.SUM) / n_total
     peak = comm.allreduce(1024.0 * resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, op=MPI.SUM)
+    warnings = implicit.tolerance_warnings[-1:]  # the last: U grew to it
+    if implicit.solver_warning is not None:
+        warnings.append(implicit.solver_warning)
     if comm.rank == 0:
         newton = max(s["newton"], 1)
         print(
@@ -374,7 +377,7 @@ def _worker(
                     "rebuilds": implicit.system.rebuilds - rebuilds0,
                     "stages": stages,
                     "failure": failure,
-                    "warning": (implicit.tolerance_warnings or [None])[-1],
+                    "warning": "; ".join(warnings) or None,
                     "bytes_per_particle": memory,
                     "peak_rss_bytes": peak,
                 }

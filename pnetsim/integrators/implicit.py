@@ -298,6 +298,9 @@ class ImplicitIntegrator(ParticleGridStages):
         #: One warning per material whose yield strain the F₀ tolerance exceeded
         #: (``_check_tolerance``), without its "pnetsim: WARNING: " prefix.
         self.tolerance_warnings: list[str] = []
+        #: The warning ``_check_linear_tolerance`` gave (once a run), or None.
+        self.solver_warning: str | None = None
+        self._solver_checked = False
         self.contraction: list[float] = []
         #: F₀ iterations of each step solved since the last ``progress_info`` (a mean hides the
         #: impacts: snow2d's flight takes one per step, its impact 9–39).
@@ -575,6 +578,8 @@ class ImplicitIntegrator(ParticleGridStages):
         self._vtol = self.settings.tolerance * max(scale, 1e-12)
         if not self.tolerance_warnings:  # until it has warned: U grows as bodies speed up
             self._check_tolerance(dt)
+        if not self._solver_checked:
+            self._check_linear_tolerance()
         self._weight = self._fill_fractions() if self.settings.criterion == "volume" else None
         self._sign = self._wall_sign[sys.owned_nodes].ravel()
         self._wall_held = self._wall_fixed[sys.owned_nodes].ravel()
@@ -612,6 +617,33 @@ class ImplicitIntegrator(ParticleGridStages):
             self.tolerance_warnings.append(warning)
             if self.grid.comm.rank == 0:
                 print(f"pnetsim: WARNING: {warning}", file=sys.stderr, flush=True)
+
+    def _check_linear_tolerance(self) -> None:
+        """Warn on rank 0 (once a run) where CG may stop above ``KSP_RTOL``: ``-ksp_rtol``
+        above it, or ``-snes_ksp_ew`` with an Eisenstat-Walker tolerance that can exceed it
+        (PETSc's default ``-snes_ksp_ew_rtolmax`` is 0.9). The velocity criterion measures the
+        Newton step, which a solve stopped early shortens: a step cut short by CG passes for a
+        converged one. Measured on metal2d_stiff (bench/README.md, "Looser linear solves"):
+        at ``-ksp_rtol 0.3`` the ball sank 4.4 cm deeper, under ``-snes_ksp_ew`` through the
+        bar at 1.2 m/s, both faster. No communication: options are the same on every rank."""
+        self._solver_checked = True
+        ksp = self.snes.getKSP()
+        if self.snes.getUseEW():
+            ew = self.snes.getParamsEW()
+            loosest, option = max(ew["rtol_0"], ew["rtol_max"]), "-snes_ksp_ew"
+        else:
+            loosest, option = ksp.getTolerances()[0], "-ksp_rtol"
+        if loosest <= KSP_RTOL:
+            return
+        self.solver_warning = (
+            f"{option} lets CG stop at a relative residual of up to {loosest:g} (pnetsim's "
+            f"default {KSP_RTOL:g}), and the implicit step's convergence test measures the "
+            f"Newton step, which a solve stopped early shortens: a step cut short can pass for "
+            f"a converged one (on metal2d_stiff the ball sank deeper, and through the bar "
+            f"under -snes_ksp_ew); check the run against one at the default"
+        )
+        if self.grid.comm.rank == 0:
+            print(f"pnetsim: WARNING: {self.solver_warning}", file=sys.stderr, flush=True)
 
     def _momentum_p2g(self) -> None:
         """P2G of mass and momentum (no stress) and, in the same pass, what ``_predict`` reads:
@@ -857,10 +889,12 @@ class ImplicitIntegrator(ParticleGridStages):
     # ------------------------------------------------------------------------------ protocol
     def continue_from(self, previous: ImplicitIntegrator) -> None:
         """The step count, the counters ``progress_info`` and the bench read, and the tolerance
-        warnings (given once a run)."""
+        and solver warnings (given once a run)."""
         super().continue_from(previous)
         self.stats, self._reported = dict(previous.stats), dict(previous._reported)
         self.tolerance_warnings = list(previous.tolerance_warnings)
+        self.solver_warning = previous.solver_warning
+        self._solver_checked = previous._solver_checked
         self.fixed_point_counts = list(previous.fixed_point_counts)
 
     def progress_info(self) -> str:

@@ -1140,6 +1140,40 @@ def test_a_tolerance_looser_than_the_yield_strain_is_a_warning(E, warns, capfd):
     sand.destroy()
 
 
+@pytest.mark.parametrize(
+    "options,named",
+    [
+        ({}, None),
+        ({"ksp_rtol": "0.05"}, None),  # tighter than the default: fine
+        ({"ksp_rtol": "0.3"}, "-ksp_rtol lets CG stop at a relative residual of up to 0.3"),
+        ({"snes_ksp_ew": ""}, "-snes_ksp_ew lets CG stop at a relative residual of up to 0.9"),
+        ({"snes_ksp_ew": "", "snes_ksp_ew_rtol0": "0.1", "snes_ksp_ew_rtolmax": "0.1"}, None),
+    ],
+)
+def test_a_linear_tolerance_looser_than_the_default_is_a_warning(options, named, capfd):
+    """CG stopped early shortens the Newton step the convergence test measures: -ksp_rtol
+    above 0.1, or Eisenstat-Walker tolerances that may exceed it, warn once a run (and
+    once only across a rebuilt integrator), on stderr and for the bench."""
+    with petsc_options(**ASSEMBLED, **options):
+        scene, imp = build(_drop(), comm=MPI.COMM_SELF)
+        for _ in range(2):
+            imp.step(scene.integrator.dt)
+    err = capfd.readouterr().err
+    if named is None:
+        assert imp.solver_warning is None and "WARNING" not in err, err
+    else:
+        assert named in imp.solver_warning and "default 0.1" in imp.solver_warning
+        assert err.count(f"pnetsim: WARNING: {imp.solver_warning}") == 1, err
+        with petsc_options(**ASSEMBLED, **options):
+            _, rebuilt = build(_drop(), comm=MPI.COMM_SELF)
+        rebuilt.continue_from(imp)
+        rebuilt.step(scene.integrator.dt)
+        assert "WARNING" not in capfd.readouterr().err
+        assert rebuilt.solver_warning == imp.solver_warning
+        rebuilt.destroy()
+    imp.destroy()
+
+
 def test_an_integrator_that_has_not_stepped_counts_no_dofs():
     """What the bench records when a warm-up on a copy failed before the timed integrator
     numbered its nodes (it raised AttributeError there)."""
