@@ -176,6 +176,11 @@ GAMG_DEFAULTS = GAMG_SMOOTHER | {"pc_gamg_agg_nsmooths": "0"}
 #: Newton and F₀ iterations per step did not grow, CG iterations per Newton step halved
 #: (bench/README.md, "Where it stands now").
 KSP_RTOL = 1e-1
+#: Newton's cap per solve (``-snes_max_it`` wins). The stiff metal's impact step converges at
+#: Δt = 1e-2 in 44 iterations; at a cap of 30 it failed there, and the two half steps of
+#: its cutback took 23 more: 60 took metal2d_stiff from 19.7 to 23.8 times explicit's speed,
+#: its ball 0.4 Δx from the explicit one's instead of 0.9 (bench/README.md, "Newton's cap").
+SNES_MAX_IT = 60
 
 
 def _default_options(prefix: str, values: dict[str, str]) -> None:
@@ -322,7 +327,7 @@ class ImplicitIntegrator(ParticleGridStages):
         snes = PETSc.SNES().create(comm=self.grid.comm)
         snes.setType(PETSc.SNES.Type.NEWTONLS)
         snes.getLineSearch().setType(PETSc.SNESLineSearch.Type.BT)
-        snes.setTolerances(rtol=1e-10, atol=1e-50, stol=0.0, max_it=30)
+        snes.setTolerances(rtol=1e-10, atol=1e-50, stol=0.0, max_it=SNES_MAX_IT)
         snes.setObjective(self.potential.objective)
         ksp = snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
