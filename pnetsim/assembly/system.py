@@ -247,6 +247,17 @@ class ActiveSystem:
         if light is not None:
             g[self.light_nodes] = light
 
+    def max_speed(self, grid_vec: PETSc.Vec) -> np.ndarray:
+        """Per axis, the largest |v_ia| on this rank's active and light nodes of a DMDA global
+        vector that ``to_grid`` wrote (its other nodes are zero): O(nodes with mass), where
+        a pass over the whole vector is O(grid nodes), 18 ms per step on snow3d's 0.6 M."""
+        g = grid_vec.getArray(readonly=True).reshape(-1, self.dim)
+        out = np.zeros(self.dim)
+        for nodes in (self.owned_nodes, self.light_nodes):
+            if nodes.size:
+                np.maximum(out, np.abs(g[nodes]).max(axis=0), out=out)
+        return out
+
     def from_grid(self, grid_vec: PETSc.Vec, out: np.ndarray) -> None:
         """Active array ``out`` (n_local·d) ← the active nodes of a DMDA global vector."""
         g = grid_vec.getArray(readonly=True).reshape(-1, self.dim)

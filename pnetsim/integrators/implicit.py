@@ -860,7 +860,7 @@ class ImplicitIntegrator(ParticleGridStages):
         most Δt max_i |v_ia| along axis a (G2P's weights are convex), so the particles are
         copied first only where one is that close to the grid's margin. Collective."""
         grid, p = self.grid, self.particles
-        speed = np.abs(grid.global_view(self._mom)).reshape(-1, grid.dim).max(axis=0, initial=0.0)
+        speed = self.system.max_speed(self._mom)  # walls' friction added none on empty nodes
         reach = np.empty_like(speed)
         grid.comm.Allreduce(speed, reach, op=MPI.MAX)
         reach *= dt

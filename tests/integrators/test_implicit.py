@@ -1184,6 +1184,38 @@ def test_an_integrator_that_has_not_stepped_counts_no_dofs():
     imp.destroy()
 
 
+def test_the_solved_speed_bound_reads_the_nodes_with_mass_only():
+    """``ActiveSystem.max_speed`` (the off-grid check's reach) equals the largest |v| per axis
+    over the whole grid vector after a step, friction applied: other nodes hold zero."""
+    data = _drop(dt=2e-3)
+    data["boundary"].update(y_min="slip", friction={"default": 0.5})
+    data["bodies"][0].update(lower=[0.35, 0.1], upper=[0.6, 0.3], velocity=[1.5, -1.0])
+    scene, imp = build(data, comm=MPI.COMM_SELF)
+    for _ in range(6):  # lands on the floor and slides on it
+        imp.step(scene.integrator.dt)
+        g = imp.grid.global_view(imp._mom).reshape(-1, 2)
+        full = np.abs(g).max(axis=0)
+        assert full.min() > 0.1
+        assert np.array_equal(imp.system.max_speed(imp._mom), full)
+    # light nodes (mass ≤ 1e-10 of the heaviest: no unknowns) count too, and may be fastest
+    from pnetsim.assembly.system import ActiveSystem
+
+    system = ActiveSystem(imp.grid)
+    mass = imp.grid.create_global(scalar=True)
+    m = mass.getArray()
+    m[[10, 11, 500]] = 1.0
+    m[[700, 701]] = 1e-14
+    system.update(mass)
+    assert system.owned_nodes.size == 3 and system.light_nodes.size == 2
+    v = imp.grid.create_global()
+    system.to_grid(np.arange(6.0) - 3.0, v, np.array([[0.5, -9.0], [7.0, 0.25]]))
+    assert np.array_equal(system.max_speed(v), [7.0, 9.0])
+    assert np.array_equal(
+        system.max_speed(v), np.abs(imp.grid.global_view(v).reshape(-1, 2)).max(axis=0)
+    )
+    imp.destroy()
+
+
 def test_a_missing_model_file_is_refused_before_any_output(tmp_path):
     data = _column()
     data["materials"]["m"] = dict(SAND, energy="no_such_model.pt")
