@@ -620,8 +620,7 @@ class ImplicitIntegrator(ParticleGridStages):
                 f"tighter [integrator] tolerance or dt"
             )
             self.tolerance_warnings.append(warning)
-            if self.grid.comm.rank == 0:
-                print(f"pnetsim: WARNING: {warning}", file=sys.stderr, flush=True)
+            self._say(f"WARNING: {warning}")
 
     def _check_linear_tolerance(self) -> None:
         """Warn on rank 0 (once a run) where CG may stop above ``KSP_RTOL``: ``-ksp_rtol``
@@ -647,8 +646,7 @@ class ImplicitIntegrator(ParticleGridStages):
             f"a converged one (on metal2d_stiff the ball sank deeper, and through the bar "
             f"under -snes_ksp_ew); check the run against one at the default"
         )
-        if self.grid.comm.rank == 0:
-            print(f"pnetsim: WARNING: {self.solver_warning}", file=sys.stderr, flush=True)
+        self._say(f"WARNING: {self.solver_warning}")
 
     def _momentum_p2g(self) -> None:
         """P2G of mass and momentum (no stress) and, in the same pass, what ``_predict`` reads:
@@ -884,12 +882,12 @@ class ImplicitIntegrator(ParticleGridStages):
 
     def _log_retry(self, failure: StepFailure, how: str) -> None:
         """Say on rank 0's stderr why the current step is retried, and how."""
+        self._say(f"step {self.step_index + 1}: {failure}; retrying {how}")
+
+    def _say(self, line: str) -> None:
+        """``pnetsim: line`` on rank 0's stderr (warnings and retries; no communication)."""
         if self.grid.comm.rank == 0:
-            print(
-                f"pnetsim: step {self.step_index + 1}: {failure}; retrying {how}",
-                file=sys.stderr,
-                flush=True,
-            )
+            print(f"pnetsim: {line}", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------------------ protocol
     def continue_from(self, previous: ImplicitIntegrator) -> None:
