@@ -14,6 +14,11 @@ takes it for every PlasticityNet file since it measured faster at every size her
 Then, per file and size, the MLP's pass alone (``mlp_input_gradient`` on random inputs): one
 pass over all rows against passes over chunks of ``chunk_rows`` rows (the closed form's
 default), each the best of ``--repeat`` alternated calls.
+
+Last, per hidden width and size, softplus and its slope (the activation pass of a softplus MLP,
+in place of the layer's rows × width pre-activations): torch's ``softplus`` beside ``sigmoid``
+against the closed form's ``z − log sigmoid(z)`` (``derivatives._act1``), best of alternated
+calls, with the largest difference of the two softplus values.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from accuracy import material_of  # noqa: E402
 
 from pnetsim.bench_implicit import median_seconds  # noqa: E402
 from pnetsim.nn import load_energy  # noqa: E402
-from pnetsim.nn.derivatives import chunk_rows, mlp_input_gradient  # noqa: E402
+from pnetsim.nn.derivatives import _act1, chunk_rows, mlp_input_gradient  # noqa: E402
 
 DEFAULT_MODELS = ("models/snow2d.pt", "models/sand2d.pt", "models/snow3d.pt", "models/sand3d.pt")
 
@@ -79,6 +84,20 @@ def main(argv: list[str] | None = None) -> int:
             one, chunks = best_alternated(calls, args.repeat)
             print(f"{Path(path).name:<22} {n:>6} {rows:>5} {1e6 * one:>10.0f} "
                   f"{1e6 * chunks:>10.0f} {chunks / one:>6.2f}")  # fmt: skip
+    print("\nsoftplus and its slope, best of alternated calls in us: torch's softplus + sigmoid,")
+    print("z - log sigmoid(z) (the closed form's), their ratio and largest softplus difference")
+    print(f"{'width':>5} {'N':>6} {'torch':>10} {'closed':>10} {'ratio':>6} {'max diff':>9}")
+    for width in (16, 64):
+        for n in (int(s) for s in args.mlp_sizes.split(",")):
+            z = torch.from_numpy(4.0 * np.random.default_rng(2).standard_normal((n, width)))
+            pair = (
+                lambda z=z: (torch.nn.functional.softplus(z), torch.sigmoid(z)),
+                partial(_act1, "softplus", z),
+            )
+            plain, closed = best_alternated(list(pair), args.repeat)
+            diff = (pair[0]()[0] - pair[1]()[0]).abs().max().item()
+            print(f"{width:>5} {n:>6} {1e6 * plain:>10.0f} {1e6 * closed:>10.0f} "
+                  f"{closed / plain:>6.2f} {diff:>9.1e}")  # fmt: skip
     return 0
 
 

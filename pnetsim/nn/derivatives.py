@@ -29,10 +29,21 @@ _PA = (1, 5, 2)  # A01, A12, A02
 _PB = (3, 7, 6)  # A10, A21, A20
 
 
+#: Where softplus's slope is taken at most: below it σ(z) = e^z underflows (to 0 at −745,
+#: whose log would make z − log σ(z) infinite); softplus(−700) = 1e-304, so nothing is lost.
+SOFTPLUS_FLOOR = -700.0
+
+
 def _act1(name: str, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """σ(z), σ'(z)."""
+    """σ(z), σ'(z). Softplus from its slope s = sigmoid(z) as z − log s (absolute error
+    ε(|z| + 1), 2e-13 at most above the floor): a sigmoid and a log pass instead of
+    ``torch.nn.functional.softplus`` (exp and log1p, slower) beside the sigmoid
+    (``bench/network_gradient.py`` times both). torch's softplus returns z above z = 20, up
+    to 2e-9 from softplus, whose slope the sigmoid is: here E and ∂E agree there too."""
     if name == "softplus":
-        return torch.nn.functional.softplus(z), torch.sigmoid(z)
+        z = z.clamp(min=SOFTPLUS_FLOOR)
+        s = torch.sigmoid(z)
+        return z.sub_(torch.log(s)), s
     if name == "tanh":
         t = torch.tanh(z)
         return t, 1.0 - t * t

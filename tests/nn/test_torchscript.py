@@ -10,6 +10,8 @@ from pnetsim.constitutive import CamClay, DruckerPrager, NeoHookean, VonMises
 from pnetsim.nn import ModelContractError, load_energy, random_energy, save_energy
 from pnetsim.nn.contract import METADATA_FILE
 from pnetsim.nn.derivatives import (
+    SOFTPLUS_FLOOR,
+    _act1,
     chunk_rows,
     mlp_input_gradient,
     mlp_input_hessian,
@@ -264,6 +266,26 @@ def test_closed_form_gradient_equals_backward(tmp_path, dim, activation, materia
     assert not np.allclose(P, 0.0)
     # "auto" (the default) takes the closed form for a PlasticityNet file
     np.testing.assert_array_equal(model.gradient(F, F0, h)[1], P)
+
+
+def test_softplus_from_its_slope_is_softplus_to_round_off_at_every_preactivation():
+    """z − log sigmoid(z) against softplus = max(z, 0) + log1p(e^−|z|): within ε(|z| + 1),
+    finite and 0 below the floor (σ(z) underflows to 0 at −745, whose log is −∞), its slope
+    the sigmoid; the input left as it was. (torch's ``softplus`` returns z above 20, 2e-9 off.)"""
+    z = torch.tensor([-1e4, -800.0, -745.5, SOFTPLUS_FLOOR, -40.0, -3.0, -1e-9, 0.0, 2.5, 36.0,
+                      40.0, 800.0, 1e4], dtype=torch.float64)  # fmt: skip
+    z = torch.cat([z, torch.linspace(-60.0, 60.0, 2001, dtype=torch.float64)])
+    before = z.clone()
+    a, s = _act1("softplus", z)
+    assert torch.equal(z, before)
+    assert torch.isfinite(a).all() and (a >= 0.0).all()
+    eps = torch.finfo(torch.float64).eps
+    bound = eps * (z.abs() + 1.0)
+    exact = z.clamp(min=0.0) + torch.log1p(torch.exp(-z.abs()))
+    assert ((a - exact).abs() <= bound).all()
+    assert torch.equal(s[z >= SOFTPLUS_FLOOR], torch.sigmoid(z[z >= SOFTPLUS_FLOOR]))
+    floor = torch.sigmoid(torch.tensor(SOFTPLUS_FLOOR, dtype=torch.float64))
+    assert 0.0 < floor < 1e-300 and (s[z < SOFTPLUS_FLOOR] == floor).all()
 
 
 @pytest.mark.parametrize("dim", [2, 3])
