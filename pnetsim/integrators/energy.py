@@ -186,6 +186,7 @@ class RelaxedEnergy:
         #: network's training ranges (they use NN = ψ).
         self.outside = 0
         self._plastic: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (q, F₀, h)
+        self._elastic_rows: np.ndarray | None = None  # the other particles (NN = ψ)
         self._evaluated: tuple | None = None  # (F, NN, ∂NN/∂F) of the last evaluation
 
     def begin(self, state: np.ndarray) -> None:
@@ -210,19 +211,31 @@ class RelaxedEnergy:
             self.outside = int(np.count_nonzero(outside))
             q = q[~outside]
             self._plastic = (q, self.F0[q], h[q])
+            keep = np.ones(F0.shape[0], np.bool_)
+            keep[q] = False
+            self._elastic_rows = np.flatnonzero(keep)
         self.L = np.subtract(self._nn(F0)[1], G, out=G)
         self.mu = np.full(F0.shape[0], self.mu_s) if self.regularize == "all" else moved * self.mu_s
 
     def _nn(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(NN, ∂NN/∂F) at ``F``: ψ and its stress in one compiled pass, overwritten on the
-        yielding particles by one network pass. The last is kept while ``F`` stays (and, for a
-        network, the expansion point): ``expand`` evaluates at F₀, where the next iterate sits,
-        and SNES asks for E and ∇E there."""
+        """(NN, ∂NN/∂F) at ``F``: ψ and its stress in one compiled pass, one network pass on
+        the yielding particles. Where those are most particles, ψ runs on the others only
+        (else it runs on all: copying most rows out and back costs more than the compiled pass
+        on the few). The last is kept while ``F`` stays (and, for a network, the expansion
+        point): ``expand`` evaluates at F₀, where the next iterate sits, and SNES asks for E
+        and ∇E there."""
         last = self._evaluated
         if last is None or not np.array_equal(last[0], F):
-            nn, dnn = self.model.energy_and_stress(F)
-            if self.network is not None and self._plastic[0].size:
-                q, F0, h = self._plastic
+            q = self._plastic[0] if self.network is not None else ()
+            rest = self._elastic_rows
+            if len(q) and rest.size < len(q):
+                nn, dnn = np.empty(F.shape[0]), np.empty_like(F)
+                if rest.size:
+                    nn[rest], dnn[rest] = self.model.energy_and_stress(F[rest])
+            else:
+                nn, dnn = self.model.energy_and_stress(F)
+            if len(q):
+                _, F0, h = self._plastic
                 nn[q], dnn[q] = self.network.gradient(F[q], F0, h)
             last = self._evaluated = (F.copy(), nn, dnn)
         return last[1], last[2]

@@ -1,5 +1,6 @@
 """The implicit integrator against analysis, the explicit ground truth, and itself on 2 ranks."""
 
+import copy
 import re
 from dataclasses import replace
 
@@ -700,7 +701,8 @@ def test_one_elastic_pass_serves_the_expansion_point_and_the_iterate_at_it():
 def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     """The network runs once per F and expansion point, on the particles whose F₀ yields only:
     ``expand`` evaluates it at F₀, where the first iterate after an expansion sits, and the
-    cached values are the uncached ones. Elsewhere NN = ψ, so Ψ = ψ exactly."""
+    cached values are the uncached ones. Elsewhere NN = ψ, so Ψ = ψ exactly, and ψ runs on
+    those particles only."""
     from pnetsim.constitutive import parse_material
     from pnetsim.nn import load_energy, random_energy
 
@@ -712,6 +714,10 @@ def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     rng = np.random.default_rng(2)
     F0 = np.eye(2) + 0.02 * rng.standard_normal((50, 2, 2))  # within the model's ranges
     energy = RelaxedEnergy(model, mu_s=model.mu, network=network)
+    psi_rows = []
+    elastic = model.energy_and_stress
+    energy.model = copy.copy(model)
+    energy.model.energy_and_stress = lambda F: psi_rows.append(F.shape[0]) or elastic(F)
     energy.expand(F0, model.initial_state(50))
     yielding = energy.mu > 0
     assert 0 < energy.yielding == yielding.sum() < 50
@@ -721,6 +727,7 @@ def test_one_network_pass_serves_the_expansion_point_and_each_f(tmp_path):
     F = F0 + 0.01 * rng.standard_normal(F0.shape)
     psi, P = energy.evaluate(F)
     assert calls == [energy.yielding] * 2
+    assert psi_rows == [50 - energy.yielding] * 2
     nn, dnn = model.energy_and_stress(F)
     nn[yielding], dnn[yielding] = gradient(F[yielding], energy.F0[yielding], energy.h[yielding])
     dF = F - energy.F0
