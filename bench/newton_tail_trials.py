@@ -1,0 +1,120 @@
+"""Trials, not kept: two ways to shorten metal2d_stiff's plastic Newton tail, on `pnetsim run`.
+
+After its elastic response the stiff metal's Newton converges linearly (‖∇E‖ × 0.9 per
+iteration: the secant tangent is too stiff along the flow direction), 44 iterations in the
+impact step. Each trial patches the implicit integrator for this process only:
+
+- ``ew-verified``: Eisenstat-Walker (``-snes_ksp_ew``, pass it) with a step test that does not
+  trust a step CG stopped early: where the velocity criterion passes on a step solved looser
+  than ``KSP_RTOL``, the next Newton step is solved at ``KSP_RTOL`` and decides. Whether EW's
+  speed (3.8× per step, bench/README.md "Looser linear solves") survives a correct stop.
+- ``extrapolate``: a line-search pre-check that doubles the Newton step while the energy keeps
+  falling (up to 64×), each trial one energy evaluation; the step test measures the undoubled
+  step. Whether the secant's short steps are the tail.
+- ``none``: the run as it is, for side-by-side timing.
+
+Prints the trial's counters on stderr after `pnetsim run`'s own output. Usage::
+
+    .venv/bin/python bench/newton_tail_trials.py TRIAL run runs/metal2d_stiff.toml \\
+        --end-time 0.1 --out DIR [pnetsim run options] [PETSc options]
+
+then ``pnetsim compare out/experiments/metal2d_stiff/explicit_4e-07 DIR`` for its accuracy.
+"""
+
+from __future__ import annotations
+
+import sys
+
+TRIALS = ("ew-verified", "extrapolate", "none")
+
+
+def ew_verified(integrator_cls, counts: dict) -> None:
+    from petsc4py import PETSc
+
+    from pnetsim.integrators import implicit
+
+    reason = PETSc.SNES.ConvergedReason
+    converged = integrator_cls._converged
+
+    def patched(self, snes, its, norms):
+        result = converged(self, snes, its, norms)
+        if getattr(self, "_verifying", False) and its > 0:  # the accurate step decides
+            self._verifying = False
+            snes.setUseEW(True)
+            counts["verified"] += result > 0
+            return result
+        loose = snes.getKSP().getTolerances()[0] > implicit.KSP_RTOL * (1 + 1e-12)
+        if result == reason.CONVERGED_SNORM_RELATIVE and snes.getUseEW() and loose:
+            self._verifying = True
+            counts["checks"] += 1
+            snes.setUseEW(False)
+            snes.getKSP().setTolerances(rtol=implicit.KSP_RTOL)
+            return reason.ITERATING
+        return result
+
+    integrator_cls._converged = patched
+
+
+def extrapolate(integrator_cls, counts: dict) -> None:
+    create, newton_step = integrator_cls._create_snes, integrator_cls._newton_step
+
+    def patched_create(self):
+        snes = create(self)
+        work = {}
+
+        def precheck(X, Y):
+            if "v" not in work or work["v"].getSize() != X.getSize():
+                work["v"] = X.duplicate()
+            trial, lam = work["v"], 1.0
+            best = self.potential.objective(snes, X)
+            while lam <= 64.0:  # SNES steps to X − λY
+                X.copy(trial)
+                trial.axpy(-lam, Y)
+                energy = self.potential.objective(snes, trial)
+                if energy >= best:
+                    break
+                best, lam = energy, 2.0 * lam
+            self._scale = max(lam / 2.0, 1.0)
+            counts["steps"] += 1
+            counts["doubled"] += self._scale > 1.0
+            if self._scale > 1.0:
+                Y.scale(self._scale)
+                return True
+            return False
+
+        snes.setLineSearchPreCheck(precheck)
+        return snes
+
+    integrator_cls._create_snes = patched_create
+    integrator_cls._newton_step = lambda self: newton_step(self) / getattr(self, "_scale", 1.0)
+
+
+def main() -> int:
+    if len(sys.argv) < 2 or sys.argv[1] not in TRIALS:
+        sys.exit(f"usage: {sys.argv[0]} {{{'|'.join(TRIALS)}}} run SCENE [options]")
+    trial, argv = sys.argv[1], sys.argv[2:]
+    from pnetsim import cli
+
+    counts = {
+        "ew-verified": {"checks": 0, "verified": 0},
+        "extrapolate": {"steps": 0, "doubled": 0},
+    }.get(trial, {})
+    init_petsc = cli._init_petsc
+
+    def init_then_patch(petsc_args: list[str]) -> None:  # PETSc reads its options first
+        init_petsc(petsc_args)
+        from pnetsim.integrators.implicit import ImplicitIntegrator
+
+        if trial == "ew-verified":
+            ew_verified(ImplicitIntegrator, counts)
+        elif trial == "extrapolate":
+            extrapolate(ImplicitIntegrator, counts)
+
+    cli._init_petsc = init_then_patch
+    rc = cli.main(argv)
+    print(f"{trial}: {counts}", file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
