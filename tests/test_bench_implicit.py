@@ -190,11 +190,15 @@ def test_the_step_timeline_counts_every_step_and_fits_both_costs(capsys):
 
 def test_the_network_gradient_bench_times_both_methods(capsys):
     """bench/network_gradient.py: a row per model and batch size with both timings, then a
-    row per MLP batch size with the chunk size and both passes' timings."""
+    row per MLP batch size with the chunk size and both passes' timings, then a row per width
+    and batch size with both softplus timings and their round-off difference."""
     model = str(ROOT / "models" / "snow2d.pt")
     argv = [model, "--sizes", "10,20", "--mlp-sizes", "300,9000", "--repeat", "2"]
     assert _bench_script("network_gradient").main(argv) == 0
-    gradient, mlp = capsys.readouterr().out.split("\n\n")
+    gradient, mlp, softplus = capsys.readouterr().out.split("\n\n")
+    rows = [line.split() for line in softplus.splitlines()[3:]]
+    assert [(int(r[0]), int(r[1])) for r in rows] == [(16, 300), (16, 9000), (64, 300), (64, 9000)]
+    assert all(float(r[2]) > 0 and float(r[3]) > 0 and float(r[5]) < 1e-12 for r in rows)
     rows = [line.split() for line in gradient.splitlines() if "snow2d.pt" in line]
     assert [int(r[1]) for r in rows] == [10, 20]
     assert all(float(r[2]) > 0 and float(r[3]) > 0 for r in rows)
