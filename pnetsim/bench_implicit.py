@@ -267,6 +267,7 @@ def _worker(
     scene = replace(
         scene, integrator=replace(scene.integrator, **_overrides(sets, scene.integrator))
     )
+    dt_implicit = scene.integrator.dt  # ``--set dt=`` is the step the timed window takes
     if energy is not None:
         energies = {}
         for name in scene.material_names:

@@ -296,3 +296,16 @@ def test_the_warm_up_on_a_copy_leaves_the_timed_particles_at_their_first_step():
     assert np.array_equal(particles.x, x) and np.array_equal(particles.v, v)
     assert np.abs(stepped.x - x).max() > 1e-4  # 1 m/s for 1 ms
     grid.destroy()
+
+
+def test_a_set_time_step_is_the_one_the_timed_implicit_steps_take():
+    """``--set dt=`` replaces the case's Δt in the steps the worker times, not only in the
+    scene the integrator reads (it once set the scene's and stepped the case's)."""
+    cmd = [sys.executable, "-m", "pnetsim.bench_implicit", "--worker", "sand2d_coarse"]
+    cmd += ["--steps", "1", "--energy", "elastic", "--set", "dt=5e-4"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+    record, _ = split_worker_output(done.stdout)
+    assert record["dt_implicit"] == 5e-4
+    assert record["speed_ratio"] == pytest.approx(
+        (record["t_explicit"] / record["dt_explicit"]) / (record["t_implicit"] / 5e-4)
+    )
