@@ -1,4 +1,4 @@
-"""Trials, not kept: two ways to shorten metal2d_stiff's plastic Newton tail, on `pnetsim run`.
+"""Trials, not kept: ways to shorten metal2d_stiff's plastic Newton tail, on `pnetsim run`.
 
 After its elastic response the stiff metal's Newton converges linearly (‖∇E‖ × 0.9 per
 iteration: the secant tangent is too stiff along the flow direction), 44 iterations in the
@@ -11,6 +11,10 @@ impact step. Each trial patches the implicit integrator for this process only:
 - ``extrapolate``: a line-search pre-check that doubles the Newton step while the energy keeps
   falling (up to 64×), each trial one energy evaluation; the step test measures the undoubled
   step. Whether the secant's short steps are the tail.
+- ``contraction``: the step test on the error the last two steps estimate, ρ/(1 − ρ) ‖Y_k‖
+  with ρ = ‖Y_k‖ / ‖Y_{k−1}‖ (at most ``RHO_MAX``; ‖Y₁‖ alone at the first step), in place of
+  ‖Y_k‖: a linearly converging tail would stop later, a fast one sooner.
+  ``contraction-safe``: never sooner than the plain test (the larger of the two).
 - ``none``: the run as it is, for side-by-side timing.
 
 Prints the trial's counters on stderr after `pnetsim run`'s own output. Usage::
@@ -25,7 +29,11 @@ from __future__ import annotations
 
 import sys
 
-TRIALS = ("ew-verified", "extrapolate", "none")
+import numpy as np
+
+TRIALS = ("ew-verified", "extrapolate", "contraction", "contraction-safe", "none")
+#: Largest contraction factor the ``contraction`` trial's estimate believes.
+RHO_MAX = 0.99
 
 
 def ew_verified(integrator_cls, counts: dict) -> None:
@@ -89,6 +97,36 @@ def extrapolate(integrator_cls, counts: dict) -> None:
     integrator_cls._newton_step = lambda self: newton_step(self) / getattr(self, "_scale", 1.0)
 
 
+def contraction(integrator_cls, counts: dict, safe: bool) -> None:
+    from petsc4py import PETSc
+
+    reason = PETSc.SNES.ConvergedReason
+    converged = integrator_cls._converged
+
+    def patched(self, snes, its, norms):
+        if its == 0 or self._one_newton:
+            self._last_step = None
+            return converged(self, snes, its, norms)
+        step, last = self._newton_step(), self._last_step
+        self._last_step = step
+        if last is None:  # one step: nothing to estimate a rate from
+            estimate = step
+        else:
+            rho = min(step / last, RHO_MAX) if last > 0.0 else 0.0
+            estimate = step * rho / (1.0 - rho)
+            if safe:  # never stop before the plain step test would
+                estimate = max(estimate, step)
+        counts["tests"] += 1
+        counts["below_step"] += estimate < step
+        if estimate <= self._vtol and np.isfinite(norms[2]):
+            return reason.CONVERGED_SNORM_RELATIVE
+        result = converged(self, snes, its, norms)
+        # the plain step test must not decide: only PETSc's own tests and the cap
+        return reason.ITERATING if result == reason.CONVERGED_SNORM_RELATIVE else result
+
+    integrator_cls._converged = patched
+
+
 def main() -> int:
     if len(sys.argv) < 2 or sys.argv[1] not in TRIALS:
         sys.exit(f"usage: {sys.argv[0]} {{{'|'.join(TRIALS)}}} run SCENE [options]")
@@ -98,6 +136,8 @@ def main() -> int:
     counts = {
         "ew-verified": {"checks": 0, "verified": 0},
         "extrapolate": {"steps": 0, "doubled": 0},
+        "contraction": {"tests": 0, "below_step": 0},
+        "contraction-safe": {"tests": 0, "below_step": 0},
     }.get(trial, {})
     init_petsc = cli._init_petsc
 
@@ -109,6 +149,8 @@ def main() -> int:
             ew_verified(ImplicitIntegrator, counts)
         elif trial == "extrapolate":
             extrapolate(ImplicitIntegrator, counts)
+        elif trial.startswith("contraction"):
+            contraction(ImplicitIntegrator, counts, safe=trial == "contraction-safe")
 
     cli._init_petsc = init_then_patch
     rc = cli.main(argv)
