@@ -166,11 +166,18 @@ ROBUST_PREFIX = "robust_"
 #: GAMG smoother of both solvers: one SOR sweep as Richardson smoother needs no eigenvalue
 #: estimate (Chebyshev's can fail on a freshly contacting stiff system).
 GAMG_SMOOTHER = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
-#: The main solver's GAMG defaults, chosen by measurement (``bench/implicit_designs.sh``,
-#: bench/README.md "Linear solver settings"): the SOR smoother and unsmoothed aggregation
-#: (cheaper set-up, which every Newton step pays) took K from 458/309/52 (Chebyshev/Jacobi,
-#: smoothed aggregation, rtol 1e-4) to 165/224/28 on metal2d/sand2d/snow2d with KSP_RTOL.
-GAMG_DEFAULTS = GAMG_SMOOTHER | {"pc_gamg_agg_nsmooths": "0"}
+#: The main solver's GAMG aggregates are unsmoothed (``-pc_gamg_agg_nsmooths 0``) up to this
+#: implicit CFL number c Δt / Δx, smoothed once above it. Unsmoothed aggregation has the
+#: cheaper set-up, which every Newton step pays: with the SOR smoother it took K from
+#: 458/309/52 (Chebyshev/Jacobi, smoothed aggregation, rtol 1e-4) to 165/224/28 on
+#: metal2d/sand2d/snow2d with KSP_RTOL (``bench/implicit_designs.sh``, bench/README.md "Linear
+#: solver settings"). Where stiffness dominates the mass, the smoothed prolongator's better
+#: coarse spaces for elasticity outweigh its set-up. Measured (bench/README.md, "Smoothed
+#: aggregation for the stiff systems"; ``pnetsim bench implicit --cases C --set dt=DT
+#: [-pc_gamg_agg_nsmooths 1]``, side by side): unsmoothed faster at 51 (metal2d_e3, 11 %) and
+#: 94 (metal2d_e10, 4–7 %), smoothed faster at 188 (metal2d_e10 at Δt = 2e-3, 11 %), 282
+#: (25 %), 939 (2.6×, and no cutback) and 9.4e3 (metal2d_stiff, 9–18 %).
+SMOOTHED_AGGREGATION_CFL = 150.0
 #: CG's relative tolerance: inexact Newton steps (the velocity criterion, not the linear solve,
 #: decides when a step is done). 1e-1 since Newton starts from the previous acceleration:
 #: Newton and F₀ iterations per step did not grow, CG iterations per Newton step halved
@@ -322,6 +329,11 @@ class ImplicitIntegrator(ParticleGridStages):
         c = max(m.wave_speed() for m in self.models)
         return c * self.settings.dt / self.grid.dx
 
+    def gamg_smooths(self) -> int:
+        """Smoothing steps of the main solver's GAMG aggregates: 1 above
+        ``SMOOTHED_AGGREGATION_CFL``, else 0 (``-pc_gamg_agg_nsmooths`` wins)."""
+        return int(self.implicit_cfl() > SMOOTHED_AGGREGATION_CFL)
+
     # ------------------------------------------------------------------------------ solver
     def _create_snes(self) -> PETSc.SNES:
         snes = PETSc.SNES().create(comm=self.grid.comm)
@@ -337,7 +349,8 @@ class ImplicitIntegrator(ParticleGridStages):
             ksp.getPC().setType(PETSc.PC.Type.JACOBI)
         else:
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
-            _default_options("", GAMG_DEFAULTS)
+            ksp.getPC().setGAMGSmooths(self.gamg_smooths())
+            _default_options("", GAMG_SMOOTHER)
         self.potential.lag_per_step = option_bool(LAG_OPTION, self.relaxed)
         # before setFromOptions: some types (aspin) fail there with PETSc's own message
         self._check_snes_type(opts.getString("snes_type", PETSc.SNES.Type.NEWTONLS), opts)

@@ -260,6 +260,40 @@ def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
     assert smoother("chebyshev")[0] == "chebyshev"
 
 
+def _gamg_smooths(imp, tmp_path) -> int:
+    """The aggregate smoothing steps the set-up GAMG reports (petsc4py has no getter)."""
+    from petsc4py import PETSc
+
+    path = str(tmp_path / "pc.txt")
+    viewer = PETSc.Viewer().createASCII(path, comm=MPI.COMM_SELF)
+    imp.snes.getKSP().getPC().view(viewer)
+    viewer.destroy()
+    text = open(path).read()
+    return int(text.split("Number smoothing steps to construct prolongation")[1].split()[0])
+
+
+@pytest.mark.parametrize(
+    ("E", "dt", "user", "smooths"),
+    [(1e8, 1e-3, None, 0), (1e10, 5e-3, None, 1), (1e10, 5e-3, "0", 0)],
+)
+def test_gamg_smooths_its_aggregates_above_a_cfl_number_and_the_command_line_wins(
+    E, dt, user, smooths, tmp_path
+):
+    """Unsmoothed aggregation up to SMOOTHED_AGGREGATION_CFL, smoothed above it (c Δt / Δx
+    12 and 590 here), -pc_gamg_agg_nsmooths over either."""
+    from pnetsim.integrators.implicit import SMOOTHED_AGGREGATION_CFL
+
+    data = _drop(dt=dt)
+    data["materials"]["m"] = {**SOFT, "E": E}
+    options = {**ASSEMBLED, **({"pc_gamg_agg_nsmooths": user} if user else {})}
+    with petsc_options(**options):
+        scene, imp = build(data, comm=MPI.COMM_SELF)
+        assert (imp.implicit_cfl() > SMOOTHED_AGGREGATION_CFL) == (E > 1e9)
+        imp.step(scene.integrator.dt)
+    assert _gamg_smooths(imp, tmp_path) == smooths
+    imp.destroy()
+
+
 def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
     """Lagged across F₀ iterations by default; elastic (and condensed) steps stay Newton."""
     _, elastic = build(_drop(), comm=MPI.COMM_SELF)
