@@ -15,6 +15,10 @@ impact step. Each trial patches the implicit integrator for this process only:
   with ρ = ‖Y_k‖ / ‖Y_{k−1}‖ (at most ``RHO_MAX``; ‖Y₁‖ alone at the first step), in place of
   ‖Y_k‖: a linearly converging tail would stop later, a fast one sooner.
   ``contraction-safe``: never sooner than the plain test (the larger of the two).
+- ``anderson``: the condensed energy's Newton steps one at a time inside the F₀ loop (its
+  expansion is a no-op there), whose Anderson mixing then accelerates the secant tangent's
+  linear tail; each Newton step keeps its energy line search, the mixed iterates are not
+  checked against the energy. The loop stops on the same velocity test.
 - ``none``: the run as it is, for side-by-side timing.
 
 Prints the trial's counters on stderr after `pnetsim run`'s own output. Usage::
@@ -31,7 +35,7 @@ import sys
 
 import numpy as np
 
-TRIALS = ("ew-verified", "extrapolate", "contraction", "contraction-safe", "none")
+TRIALS = ("ew-verified", "extrapolate", "contraction", "contraction-safe", "anderson", "none")
 #: Largest contraction factor the ``contraction`` trial's estimate believes.
 RHO_MAX = 0.99
 
@@ -127,6 +131,18 @@ def contraction(integrator_cls, counts: dict, safe: bool) -> None:
     integrator_cls._converged = patched
 
 
+def anderson(integrator_cls, counts: dict) -> None:
+    init = integrator_cls.__init__
+
+    def patched(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.relaxed = True  # the F₀ loop's Newton-step nesting and its Anderson mixing
+        self.potential.lag_per_step = False  # a fresh Newton matrix every step, as before
+        counts["integrators"] += 1
+
+    integrator_cls.__init__ = patched
+
+
 def main() -> int:
     if len(sys.argv) < 2 or sys.argv[1] not in TRIALS:
         sys.exit(f"usage: {sys.argv[0]} {{{'|'.join(TRIALS)}}} run SCENE [options]")
@@ -138,6 +154,7 @@ def main() -> int:
         "extrapolate": {"steps": 0, "doubled": 0},
         "contraction": {"tests": 0, "below_step": 0},
         "contraction-safe": {"tests": 0, "below_step": 0},
+        "anderson": {"integrators": 0},
     }.get(trial, {})
     init_petsc = cli._init_petsc
 
@@ -149,6 +166,8 @@ def main() -> int:
             ew_verified(ImplicitIntegrator, counts)
         elif trial == "extrapolate":
             extrapolate(ImplicitIntegrator, counts)
+        elif trial == "anderson":
+            anderson(ImplicitIntegrator, counts)
         elif trial.startswith("contraction"):
             contraction(ImplicitIntegrator, counts, safe=trial == "contraction-safe")
 
