@@ -264,11 +264,11 @@ def _gamg_smooths(imp, tmp_path) -> int:
     """The aggregate smoothing steps the set-up GAMG reports (petsc4py has no getter)."""
     from petsc4py import PETSc
 
-    path = str(tmp_path / "pc.txt")
-    viewer = PETSc.Viewer().createASCII(path, comm=MPI.COMM_SELF)
+    path = tmp_path / "pc.txt"
+    viewer = PETSc.Viewer().createASCII(str(path), comm=MPI.COMM_SELF)
     imp.snes.getKSP().getPC().view(viewer)
     viewer.destroy()
-    text = open(path).read()
+    text = path.read_text()
     return int(text.split("Number smoothing steps to construct prolongation")[1].split()[0])
 
 
