@@ -534,7 +534,7 @@ def _print_table(
         yielding = f"{r['yielding']:.2f}" if r.get("yielding") is not None else "-"
         print(
             f"{r['case']:<14}{r['particles']:>9}{r['dofs']:>7}{r['steps']:>6}"
-            f"{r['dt_implicit']:>8.0e}"
+            f"{r['dt_implicit']:>8.1e}"
             f"{r['dt_explicit']:>10.2e}{1e3 * r['t_implicit']:>9.1f}{1e3 * r['t_explicit']:>9.2f}"
             f"{r['K']:>7.1f}{r['speed_ratio']:>7.2f}{r['fixed_point']:>6.1f}"
             f"{r['fixed_point_max']:>6}"

@@ -112,9 +112,11 @@ def test_the_table_names_a_run_that_warned_it_is_not_faithful(monkeypatch, capsy
     bench.run_implicit_benchmark(("metal2d_stiff",))
     out = capsys.readouterr().out
     assert "  metal2d_stiff warned: step 1: the implicit tolerance (0.005 x 2.1 m/s)" in out
-    record["warning"] = None
+    record["warning"], record["dt_implicit"] = None, 2.5e-3
     bench.run_implicit_benchmark(("metal2d_stiff",))
-    assert "warned" not in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "warned" not in out
+    assert " 2.5e-03  4.00e-07" in out  # a set Δt as set (one digit printed 3e-03)
 
 
 def test_several_rank_counts_give_a_table_each_and_the_speedups_per_round(monkeypatch, capsys):
