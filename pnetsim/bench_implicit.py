@@ -260,8 +260,8 @@ def _worker(
     from pnetsim.simulation import distribute
 
     c = SCENES[case]
-    dt_implicit, n_implicit, n_explicit = c.dt, steps or c.steps, c.explicit_steps
-    scene = _load(ROOT / c.path, dt_implicit, c.dx_factor, c.stiffness)
+    n_implicit, n_explicit = steps or c.steps, c.explicit_steps
+    scene = _load(ROOT / c.path, c.dt, c.dx_factor, c.stiffness)
     mu_s_factor = [float(p.partition("=")[2]) for p in sets if p.startswith("mu_s=")]
     sets = [p for p in sets if not p.startswith("mu_s=")]
     scene = replace(
