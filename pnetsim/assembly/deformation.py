@@ -19,9 +19,10 @@ stencil lies inside the block. Particles do not move while a step is solved, so
 ``ParticleStencils`` keeps what the two maps read for the whole step: in 2D a table of each
 particle's 9 slots and ∇w_iq, and the light nodes' part of Σ_i v_i ⊗ ∇w_iq (the Newton
 operator's products read the same table, ``assembly.operator``); in 3D the kernels recompute
-the weights in every call. One compiled kernel per dimension, its loops over the 3^d nodes
-unrolled (``assembly.stencil`` gives the same nodes and gradients through per-node arrays,
-for the Hessian).
+the weights in every call and sum-factorize the tensor-product gradients along x-lines
+(``slot_gradient_3d``, ``add_slot_forces_3d``, which the operator's products share). One
+compiled kernel per dimension (``assembly.stencil`` gives the same nodes and gradients
+through per-node arrays, for the Hessian).
 """
 
 from __future__ import annotations
@@ -121,33 +122,82 @@ def _gather_2d(slots, grad, light_grad, u, dt, Fn, F):
             F[q, 1, b] = f1 + dt * (g10 * f0 + g11 * f1)
 
 
+@nb.njit(cache=True, inline="always")
+def slot_gradient_3d(u, light, node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz):
+    """Σ_i v_i ⊗ ∇w_iq (row-major, 9 scalars) over the 27 nodes from ``flat0``: v_i = u[slot]
+    where node i has a slot, else ``light[i]``, or nothing where ``light`` is None (a Newton
+    direction: zero off the unknowns; numba prunes the branch). Sum-factorized: ∇w_i = (w'_x
+    w_y w_z, w_x w'_y w_z, w_x w_y w'_z), so each x-line of three nodes contributes its sums
+    Σ v w'_x and Σ v w_x, weighted once by the line's y-z factors (6 products per node instead
+    of 12; bench/README.md, "Sum-factorized 3D kernels")."""
+    g0 = g1 = g2 = g3 = g4 = g5 = g6 = g7 = g8 = 0.0
+    for k in range(3):
+        for j in range(3):
+            row = flat0 + k * sz + j * sy
+            x0 = x1 = x2 = y0 = y1 = y2 = 0.0  # Σ_i v_i w'_x(i), Σ_i v_i w_x(i) per component
+            for i in range(3):
+                n = row + i
+                s = node_slot[n]
+                if s >= 0:
+                    u0, u1, u2 = u[s, 0], u[s, 1], u[s, 2]
+                elif light is None:  # no unknown here
+                    continue
+                else:
+                    u0, u1, u2 = light[n, 0], light[n, 1], light[n, 2]
+                a, b = dwx[i], wx[i]
+                x0 += u0 * a
+                x1 += u1 * a
+                x2 += u2 * a
+                y0 += u0 * b
+                y1 += u1 * b
+                y2 += u2 * b
+            wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
+            g0, g1, g2 = g0 + x0 * wyz, g1 + y0 * dyz, g2 + y0 * ydz
+            g3, g4, g5 = g3 + x1 * wyz, g4 + y1 * dyz, g5 + y1 * ydz
+            g6, g7, g8 = g6 + x2 * wyz, g7 + y2 * dyz, g8 + y2 * ydz
+    return g0, g1, g2, g3, g4, g5, g6, g7, g8
+
+
+@nb.njit(cache=True, inline="always")
+def add_slot_forces_3d(node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz, A, f):
+    """f[slot_i] += A ∇w_iq (A: 9 scalars, row-major) over the 27 nodes from ``flat0`` that
+    have a slot: the scatter of a stress and of a Newton product (the gather's transpose,
+    sum-factorized alike: per x-line, A's first column times the line's w_y w_z and the other
+    two times its w'_y w_z and w_y w'_z, then two products per node and component)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = A
+    for k in range(3):
+        for j in range(3):
+            row = flat0 + k * sz + j * sy
+            wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
+            x0, x1, x2 = a00 * wyz, a10 * wyz, a20 * wyz  # times w'_x(i)
+            y0 = a01 * dyz + a02 * ydz  # times w_x(i)
+            y1 = a11 * dyz + a12 * ydz
+            y2 = a21 * dyz + a22 * ydz
+            for i in range(3):
+                n = node_slot[row + i]
+                if n < 0:  # no unknown: its force is nobody's
+                    continue
+                a, b = dwx[i], wx[i]
+                f[n, 0] += x0 * a + y0 * b
+                f[n, 1] += x1 * a + y1 * b
+                f[n, 2] += x2 * a + y2 * b
+
+
 @nb.njit(cache=True)
 def _gather_3d(u, light, node_slot, inv_dx, origin, strides, dt, x, Fn, F):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    G = np.empty((3, 3))
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
-        G[:] = 0.0
-        for k in range(3):
-            for j in range(3):
-                row = flat0 + k * sz + j * sy
-                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
-                for i in range(3):
-                    n = row + i
-                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
-                    s = node_slot[n]
-                    for a in range(3):
-                        ua = u[s, a] if s >= 0 else light[n, a]
-                        G[a, 0] += ua * gx
-                        G[a, 1] += ua * gy
-                        G[a, 2] += ua * gz
-        for a in range(3):
-            for b in range(3):
-                F[q, a, b] = Fn[q, a, b] + dt * (
-                    G[a, 0] * Fn[q, 0, b] + G[a, 1] * Fn[q, 1, b] + G[a, 2] * Fn[q, 2, b]
-                )
+        g0, g1, g2, g3, g4, g5, g6, g7, g8 = slot_gradient_3d(
+            u, light, node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz
+        )
+        for b in range(3):
+            f0, f1, f2 = Fn[q, 0, b], Fn[q, 1, b], Fn[q, 2, b]
+            F[q, 0, b] = f0 + dt * (g0 * f0 + g1 * f1 + g2 * f2)
+            F[q, 1, b] = f1 + dt * (g3 * f0 + g4 * f1 + g5 * f2)
+            F[q, 2, b] = f2 + dt * (g6 * f0 + g7 * f1 + g8 * f2)
 
 
 @nb.njit(cache=True)
@@ -166,26 +216,23 @@ def _scatter_3d(P, Fn, vol0, dt, x, inv_dx, origin, strides, node_slot, f):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    A = np.empty((3, 3))
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
         s = dt * vol0[q]
-        for a in range(3):
-            for b in range(3):
-                A[a, b] = s * (
-                    P[q, a, 0] * Fn[q, b, 0] + P[q, a, 1] * Fn[q, b, 1] + P[q, a, 2] * Fn[q, b, 2]
-                )
-        for k in range(3):
-            for j in range(3):
-                row = flat0 + k * sz + j * sy
-                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
-                for i in range(3):
-                    sl = node_slot[row + i]
-                    if sl < 0:
-                        continue
-                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
-                    for a in range(3):
-                        f[sl, a] += A[a, 0] * gx + A[a, 1] * gy + A[a, 2] * gz
+        # A = Δt V⁰_q P_q Fⁿ_qᵀ, row-major
+        a00 = s * (P[q, 0, 0] * Fn[q, 0, 0] + P[q, 0, 1] * Fn[q, 0, 1] + P[q, 0, 2] * Fn[q, 0, 2])
+        a01 = s * (P[q, 0, 0] * Fn[q, 1, 0] + P[q, 0, 1] * Fn[q, 1, 1] + P[q, 0, 2] * Fn[q, 1, 2])
+        a02 = s * (P[q, 0, 0] * Fn[q, 2, 0] + P[q, 0, 1] * Fn[q, 2, 1] + P[q, 0, 2] * Fn[q, 2, 2])
+        a10 = s * (P[q, 1, 0] * Fn[q, 0, 0] + P[q, 1, 1] * Fn[q, 0, 1] + P[q, 1, 2] * Fn[q, 0, 2])
+        a11 = s * (P[q, 1, 0] * Fn[q, 1, 0] + P[q, 1, 1] * Fn[q, 1, 1] + P[q, 1, 2] * Fn[q, 1, 2])
+        a12 = s * (P[q, 1, 0] * Fn[q, 2, 0] + P[q, 1, 1] * Fn[q, 2, 1] + P[q, 1, 2] * Fn[q, 2, 2])
+        a20 = s * (P[q, 2, 0] * Fn[q, 0, 0] + P[q, 2, 1] * Fn[q, 0, 1] + P[q, 2, 2] * Fn[q, 0, 2])
+        a21 = s * (P[q, 2, 0] * Fn[q, 1, 0] + P[q, 2, 1] * Fn[q, 1, 1] + P[q, 2, 2] * Fn[q, 1, 2])
+        a22 = s * (P[q, 2, 0] * Fn[q, 2, 0] + P[q, 2, 1] * Fn[q, 2, 1] + P[q, 2, 2] * Fn[q, 2, 2])
+        add_slot_forces_3d(
+            node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz,
+            (a00, a01, a02, a10, a11, a12, a20, a21, a22), f,
+        )  # fmt: skip
 
 
 class ParticleStencils:

@@ -30,8 +30,10 @@ from petsc4py import PETSc
 from pnetsim.assembly.deformation import (
     ParticleStencils,
     add_slot_forces_2d,
+    add_slot_forces_3d,
     base_node_3d,
     slot_gradient_2d,
+    slot_gradient_3d,
 )
 from pnetsim.grid import Grid
 
@@ -109,52 +111,44 @@ def _prepare_3d(Hq, Fn, vol0, dt, S):
                         )
 
 
+@nb.njit(cache=True, inline="always")
+def _packed_times(S, q, g):
+    """C_q g (9 scalars) for C_q's upper triangle in ``S[q]`` (C[r, c] = C[c, r] =
+    S[q, _packed(min(r, c), max(r, c))]), written out so that g and the result stay in
+    registers."""
+    g0, g1, g2, g3, g4, g5, g6, g7, g8 = g
+    return (
+        S[q, 0] * g0 + S[q, 1] * g1 + S[q, 2] * g2 + S[q, 3] * g3 + S[q, 4] * g4
+        + S[q, 5] * g5 + S[q, 6] * g6 + S[q, 7] * g7 + S[q, 8] * g8,
+        S[q, 1] * g0 + S[q, 9] * g1 + S[q, 10] * g2 + S[q, 11] * g3 + S[q, 12] * g4
+        + S[q, 13] * g5 + S[q, 14] * g6 + S[q, 15] * g7 + S[q, 16] * g8,
+        S[q, 2] * g0 + S[q, 10] * g1 + S[q, 17] * g2 + S[q, 18] * g3 + S[q, 19] * g4
+        + S[q, 20] * g5 + S[q, 21] * g6 + S[q, 22] * g7 + S[q, 23] * g8,
+        S[q, 3] * g0 + S[q, 11] * g1 + S[q, 18] * g2 + S[q, 24] * g3 + S[q, 25] * g4
+        + S[q, 26] * g5 + S[q, 27] * g6 + S[q, 28] * g7 + S[q, 29] * g8,
+        S[q, 4] * g0 + S[q, 12] * g1 + S[q, 19] * g2 + S[q, 25] * g3 + S[q, 30] * g4
+        + S[q, 31] * g5 + S[q, 32] * g6 + S[q, 33] * g7 + S[q, 34] * g8,
+        S[q, 5] * g0 + S[q, 13] * g1 + S[q, 20] * g2 + S[q, 26] * g3 + S[q, 31] * g4
+        + S[q, 35] * g5 + S[q, 36] * g6 + S[q, 37] * g7 + S[q, 38] * g8,
+        S[q, 6] * g0 + S[q, 14] * g1 + S[q, 21] * g2 + S[q, 27] * g3 + S[q, 32] * g4
+        + S[q, 36] * g5 + S[q, 39] * g6 + S[q, 40] * g7 + S[q, 41] * g8,
+        S[q, 7] * g0 + S[q, 15] * g1 + S[q, 22] * g2 + S[q, 28] * g3 + S[q, 33] * g4
+        + S[q, 37] * g5 + S[q, 40] * g6 + S[q, 42] * g7 + S[q, 43] * g8,
+        S[q, 8] * g0 + S[q, 16] * g1 + S[q, 23] * g2 + S[q, 29] * g3 + S[q, 34] * g4
+        + S[q, 38] * g5 + S[q, 41] * g6 + S[q, 43] * g7 + S[q, 44] * g8,
+    )  # fmt: skip
+
+
 @nb.njit(cache=True)
 def _apply_3d(S, x, inv_dx, origin, strides, node_slot, u, f):
     sy, sz = strides[1], strides[2]
     wx, dwx, wy, dwy = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     wz, dwz = np.empty(3), np.empty(3)
-    g, p = np.empty(9), np.empty(9)  # Σ_i u_i ⊗ ∇w_iq (row-major) and C_q times it
     for q in range(x.shape[0]):
         flat0 = base_node_3d(x, q, inv_dx, origin, sy, sz, wx, dwx, wy, dwy, wz, dwz)
-        g[:] = 0.0
-        for k in range(3):
-            for j in range(3):
-                row = flat0 + k * sz + j * sy
-                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
-                for i in range(3):
-                    n = node_slot[row + i]
-                    if n < 0:
-                        continue
-                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
-                    for a in range(3):
-                        ua = u[n, a]
-                        g[3 * a] += ua * gx
-                        g[3 * a + 1] += ua * gy
-                        g[3 * a + 2] += ua * gz
-        p[:] = 0.0
-        m = 0
-        for r in range(9):  # p = C_q g from the upper triangle, row by row
-            gr = g[r]
-            acc = p[r] + S[q, m] * gr
-            m += 1
-            for c in range(r + 1, 9):
-                s = S[q, m]
-                m += 1
-                acc += s * g[c]
-                p[c] += s * gr
-            p[r] = acc
-        for k in range(3):
-            for j in range(3):
-                row = flat0 + k * sz + j * sy
-                wyz, dyz, ydz = wy[j] * wz[k], dwy[j] * wz[k], wy[j] * dwz[k]
-                for i in range(3):
-                    n = node_slot[row + i]
-                    if n < 0:
-                        continue
-                    gx, gy, gz = dwx[i] * wyz, wx[i] * dyz, wx[i] * ydz
-                    for a in range(3):
-                        f[n, a] += p[3 * a] * gx + p[3 * a + 1] * gy + p[3 * a + 2] * gz
+        g = slot_gradient_3d(u, None, node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz)
+        p = _packed_times(S, q, g)
+        add_slot_forces_3d(node_slot, flat0, sy, sz, wx, dwx, wy, dwy, wz, dwz, p, f)
 
 
 @nb.njit(cache=True)
