@@ -178,6 +178,29 @@ GAMG_SMOOTHER = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
 #: 94 (metal2d_e10, 4–7 %), smoothed faster at 188 (metal2d_e10 at Δt = 2e-3, 11 %), 282
 #: (25 %), 939 (2.6×, and no cutback) and 9.4e3 (metal2d_stiff, 9–18 %).
 SMOOTHED_AGGREGATION_CFL = 150.0
+#: In 2D, above this implicit CFL number c Δt / Δx (and on grids of at most
+#: ``DIRECT_SOLVER_MAX_DOFS``), the main solver's preconditioner is a sparse Cholesky
+#: factorization instead of GAMG: PETSc's own, in quotient minimum degree order (on more than
+#: one rank ``redundant``: every rank factors the whole system, which PETSc's sequential
+#: factorization needs), refactored every ``DIRECT_SOLVER_LAG``-th Newton iteration
+#: (``-snes_lag_preconditioner``), CG running on the current matrix. There, stiffness
+#: dominates the mass by up to 10⁸ and the secant tangent's soft plastic zone sits between
+#: stiff bodies: CG + GAMG took 40–60 iterations per Newton step. Measured (bench/README.md,
+#: "A lagged Cholesky factorization for the stiff 2D systems"; bench workers ``--set dt=DT
+#: [-- -pc_type cholesky ...]``, side by side): GAMG faster at 51 (metal2d_e3, 1.9×), 94
+#: (1.9×) and 188 (1.2×), the factorization at 282 (1.16×), 939 (2.2×) and 9.4e3
+#: (metal2d_stiff, 2.9×: 9.6 Newton iterations per step against 12.2, 5 CG iterations each
+#: against 41). 3D keeps GAMG: a 3D factorization's fill grows as n^(4/3).
+DIRECT_SOLVER_CFL = 250.0
+#: Refactor every third Newton iteration: metal2d_stiff's step took 1.58, 1.41, 1.45, 1.58 s at
+#: a lag of 2, 3, 4, 6 (nested dissection order; 2.8, 4.8, 8.7, 14.7 CG iterations per Newton
+#: step), and 3.70 s with one factorization per solve (69 CG iterations per Newton step),
+#: against 3.53 s with GAMG.
+DIRECT_SOLVER_LAG = 3
+#: The direct solver's size limit, in grid DOFs (nodes × 2; the active ones are fewer): 2D fill
+#: grows as n log n and the factorization as n^1.5, GAMG's work as n. An estimate, not a
+#: measurement: 4.5 times metal2d_stiff's 66 k, where the factorization is 2.9 times faster.
+DIRECT_SOLVER_MAX_DOFS = 300_000
 #: CG's relative tolerance: inexact Newton steps (the velocity criterion, not the linear solve,
 #: decides when a step is done). 1e-1 since Newton starts from the previous acceleration:
 #: Newton and F₀ iterations per step did not grow, CG iterations per Newton step halved
@@ -334,6 +357,18 @@ class ImplicitIntegrator(ParticleGridStages):
         ``SMOOTHED_AGGREGATION_CFL``, else 0 (``-pc_gamg_agg_nsmooths`` wins)."""
         return int(self.implicit_cfl() > SMOOTHED_AGGREGATION_CFL)
 
+    def direct_solver(self) -> bool:
+        """Whether the main solver's default preconditioner is the lagged Cholesky
+        factorization (``DIRECT_SOLVER_CFL``): an assembled 2D system above that CFL number on
+        a grid of at most ``DIRECT_SOLVER_MAX_DOFS``."""
+        grid = self.grid
+        return (
+            not self.matrix_free
+            and grid.dim == 2
+            and self.implicit_cfl() > DIRECT_SOLVER_CFL
+            and grid.dim * int(np.prod(grid.da.getSizes())) <= DIRECT_SOLVER_MAX_DOFS
+        )
+
     # ------------------------------------------------------------------------------ solver
     def _create_snes(self) -> PETSc.SNES:
         snes = PETSc.SNES().create(comm=self.grid.comm)
@@ -345,8 +380,11 @@ class ImplicitIntegrator(ParticleGridStages):
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=KSP_RTOL, max_it=500)
         opts = PETSc.Options()
+        scoped: list[str] = []  # defaults only this SNES's setFromOptions reads
         if self.matrix_free:
             ksp.getPC().setType(PETSc.PC.Type.JACOBI)
+        elif self.direct_solver() and not opts.hasName("pc_type"):
+            scoped = self._set_direct_solver(ksp.getPC(), opts)
         else:
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
             ksp.getPC().setGAMGSmooths(self.gamg_smooths())
@@ -354,9 +392,13 @@ class ImplicitIntegrator(ParticleGridStages):
         self.potential.lag_per_step = option_bool(LAG_OPTION, self.relaxed)
         # before setFromOptions: some types (aspin) fail there with PETSc's own message
         self._check_snes_type(opts.getString("snes_type", PETSc.SNES.Type.NEWTONLS), opts)
-        configure(
-            snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
-        )
+        try:
+            configure(
+                snes.setFromOptions, "implicit solver", "check its -snes_*, -ksp_*, -pc_* options"
+            )
+        finally:
+            for key in scoped:
+                opts.delValue(key)
         self._check_solver_options(snes, opts)
         #: ``-snes_mf``: PETSc's finite-difference operator is the only matrix (no robust retry)
         self._fd_operator_only = opts.getBool("snes_mf", False)
@@ -376,6 +418,28 @@ class ImplicitIntegrator(ParticleGridStages):
                 e.tangent = tangent
         self._monitor = option_bool(MONITOR_OPTION, False)
         return snes
+
+    def _set_direct_solver(self, pc: PETSc.PC, opts: PETSc.Options) -> list[str]:
+        """Make ``pc`` the lagged Cholesky preconditioner (``DIRECT_SOLVER_CFL``); called only
+        where the user set no ``-pc_type``. The lag and, on more than one rank, the redundant
+        solver's inner preconditioner are PETSc options (petsc4py sets neither), put into the
+        database where the user set none: returns those this SNES's ``setFromOptions`` alone
+        should read (the lag), to take out again after it."""
+        ordering = PETSc.Mat.OrderingType.QMD
+        if self.grid.comm.size == 1:
+            pc.setType(PETSc.PC.Type.CHOLESKY)
+            pc.setFactorOrdering(ordering)
+        else:  # read at the redundant solver's set-up: they stay, like GAMG's smoother
+            pc.setType(PETSc.PC.Type.REDUNDANT)
+            inner = {"pc_type": "cholesky", "pc_factor_mat_ordering_type": ordering}
+            for key, value in inner.items():
+                if not opts.hasName("redundant_" + key):
+                    opts.setValue("redundant_" + key, value)
+        lag = "snes_lag_preconditioner"
+        if opts.hasName(lag):
+            return []
+        opts.setValue(lag, str(DIRECT_SOLVER_LAG))
+        return [lag]
 
     def _check_solver_options(self, snes: PETSc.SNES, opts: PETSc.Options) -> None:
         """Refuse, before any output, the solver options the implicit step cannot honour: a

@@ -260,38 +260,132 @@ def test_gamg_smoother_defaults_reach_the_levels_and_the_command_line_wins():
     assert smoother("chebyshev")[0] == "chebyshev"
 
 
-def _gamg_smooths(imp, tmp_path) -> int:
-    """The aggregate smoothing steps the set-up GAMG reports (petsc4py has no getter)."""
+def _solver_view(imp, tmp_path) -> str:
+    """What the main SNES, its KSP and PC report (petsc4py has no getter for GAMG's aggregate
+    smoothing or for SNES's preconditioner lag)."""
     from petsc4py import PETSc
 
-    path = tmp_path / "pc.txt"
+    path = tmp_path / "snes.txt"
     viewer = PETSc.Viewer().createASCII(str(path), comm=MPI.COMM_SELF)
-    imp.snes.getKSP().getPC().view(viewer)
+    imp.snes.view(viewer)
     viewer.destroy()
-    text = path.read_text()
-    return int(text.split("Number smoothing steps to construct prolongation")[1].split()[0])
+    return path.read_text()
+
+
+def _gamg_smooths(view: str) -> int:
+    return int(view.split("Number smoothing steps to construct prolongation")[1].split()[0])
+
+
+def _lag(view: str) -> int:
+    """SNES's preconditioner lag (1: rebuilt with every Newton matrix)."""
+    found = re.search(r"rebuilt every (\d+) new Jacobians", view)
+    return int(found.group(1)) if found else 1
 
 
 @pytest.mark.parametrize(
-    ("E", "dt", "user", "smooths"),
-    [(1e8, 1e-3, None, 0), (1e10, 5e-3, None, 1), (1e10, 5e-3, "0", 0)],
+    ("E", "dt", "user", "pc", "smooths", "lag"),
+    [
+        (1e8, 1e-3, {}, "gamg", 0, 1),  # c Δt / Δx 12
+        (1e10, 1.7e-3, {}, "gamg", 1, 1),  # 200: smoothed aggregation
+        (1e10, 5e-3, {}, "cholesky", None, 3),  # 590: the lagged factorization
+        (1e10, 5e-3, {"snes_lag_preconditioner": "2"}, "cholesky", None, 2),
+        (1e10, 5e-3, {"pc_type": "gamg"}, "gamg", 1, 1),
+        (1e10, 5e-3, {"pc_type": "gamg", "pc_gamg_agg_nsmooths": "0"}, "gamg", 0, 1),
+    ],
 )
-def test_gamg_smooths_its_aggregates_above_a_cfl_number_and_the_command_line_wins(
-    E, dt, user, smooths, tmp_path
+def test_the_preconditioner_follows_the_cfl_number_and_the_command_line_wins(
+    E, dt, user, pc, smooths, lag, tmp_path
 ):
-    """Unsmoothed aggregation up to SMOOTHED_AGGREGATION_CFL, smoothed above it (c Δt / Δx
-    12 and 590 here), -pc_gamg_agg_nsmooths over either."""
-    from pnetsim.integrators.implicit import SMOOTHED_AGGREGATION_CFL
+    """2D assembled systems: GAMG, its aggregates smoothed above SMOOTHED_AGGREGATION_CFL;
+    above DIRECT_SOLVER_CFL a Cholesky factorization in quotient minimum degree order,
+    refactored every third Newton iteration. -pc_type and the other options win, and the lag
+    pnetsim sets is not left in the options database for the next solver."""
+    from petsc4py import PETSc
+
+    from pnetsim.integrators.implicit import DIRECT_SOLVER_CFL, SMOOTHED_AGGREGATION_CFL
 
     data = _drop(dt=dt)
     data["materials"]["m"] = {**SOFT, "E": E}
-    options = {**ASSEMBLED, **({"pc_gamg_agg_nsmooths": user} if user else {})}
-    with petsc_options(**options):
+    with petsc_options(**ASSEMBLED, **user):
         scene, imp = build(data, comm=MPI.COMM_SELF)
-        assert (imp.implicit_cfl() > SMOOTHED_AGGREGATION_CFL) == (E > 1e9)
+        cfl = imp.implicit_cfl()
+        assert (cfl > SMOOTHED_AGGREGATION_CFL) == (E > 1e9)
+        assert (cfl > DIRECT_SOLVER_CFL) == (dt > 2e-3) == imp.direct_solver()
         imp.step(scene.integrator.dt)
-    assert _gamg_smooths(imp, tmp_path) == smooths
+        assert imp.stats["cutbacks"] == 0
+        view = _solver_view(imp, tmp_path)
+    assert imp.snes.getKSP().getPC().getType() == pc
+    if smooths is not None:
+        assert _gamg_smooths(view) == smooths
+    else:
+        assert "matrix ordering: qmd" in view
+    assert _lag(view) == lag
+    assert not PETSc.Options().hasName("snes_lag_preconditioner")
     imp.destroy()
+
+
+def test_stiff_3d_systems_keep_gamg():
+    """A 3D factorization fills in as n^(4/3): GAMG (smoothed) at c Δt / Δx above the 2D
+    direct solver's threshold."""
+    from pnetsim.integrators.implicit import DIRECT_SOLVER_CFL
+
+    data = scene_dict(
+        3,
+        materials={"m": {**SOFT, "E": 1e10}},
+        bodies=[_box(3, [0.35, 0.35, 0.2], [0.6, 0.6, 0.4])],
+        integrator={"dt": 5e-3, "type": "implicit"},
+    )
+    with petsc_options(**ASSEMBLED):
+        _, imp = build(data, comm=MPI.COMM_SELF)
+    assert imp.implicit_cfl() > DIRECT_SOLVER_CFL and not imp.direct_solver()
+    assert imp.snes.getKSP().getPC().getType() == "gamg"
+    imp.destroy()
+
+
+def _stiff_drop(tolerance: float) -> dict:
+    """An elastic block at E = 1e10 dropped at Δt = 5e-3 (c Δt / Δx 590): the direct solver's
+    regime."""
+    data = _drop(dt=5e-3, tolerance=tolerance)
+    data["materials"]["m"] = {**SOFT, "E": 1e10}
+    return data
+
+
+def test_the_lagged_factorization_and_gamg_reach_the_same_steps():
+    data = _stiff_drop(tolerance=1e-8)
+    runs = []
+    for user in ({}, {"pc_type": "gamg"}):
+        with petsc_options(**ASSEMBLED, **user):
+            scene, imp = build(data, comm=MPI.COMM_SELF)
+            for _ in range(4):
+                imp.step(scene.integrator.dt)
+        assert imp.stats["cutbacks"] == 0
+        runs.append((imp.snes.getKSP().getPC().getType(), gather_by_id(imp.particles)))
+        imp.destroy()
+    assert [kind for kind, _ in runs] == ["cholesky", "gamg"]
+    err = np.abs(runs[0][1]["x"] - runs[1][1]["x"]).max()
+    assert err < 1e-6 * scene.domain.dx, f"max position difference {err}"
+
+
+@pytest.mark.mpi
+def test_the_direct_solver_runs_redundantly_on_two_ranks_and_agrees_with_one():
+    """PETSc's factorization is sequential: on more than one rank every rank factors the
+    whole system (``redundant``), and the runs agree to the solver tolerance."""
+    comm = MPI.COMM_WORLD
+    data = _stiff_drop(tolerance=1e-8)
+    data["bodies"][0].update(lower=[0.4, 0.2], upper=[0.6, 0.4])  # across the split at x = 0.5
+    runs = []
+    for c in (MPI.COMM_SELF, comm):
+        with petsc_options(**ASSEMBLED):
+            scene, imp = build(data, comm=c)
+            for _ in range(4):
+                imp.step(scene.integrator.dt)
+        expected = "cholesky" if c.size == 1 else "redundant"
+        assert_all_ranks(imp.snes.getKSP().getPC().getType() == expected, "the direct solver")
+        assert_all_ranks(imp.stats["cutbacks"] == 0, "no cutback")
+        runs.append(gather_by_id(imp.particles, c))
+        imp.destroy()
+    err = np.abs(runs[0]["x"] - runs[1]["x"]).max()
+    assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
 
 
 def test_the_hessian_is_kept_per_step_only_where_the_f0_loop_runs():
@@ -365,7 +459,8 @@ def test_a_failed_linear_solve_names_how_the_robust_retry_failed(matrix_free):
 
 
 def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_options_win():
-    """Soft scenes apply the operator with Jacobi-CG; stiff ones assemble for GAMG."""
+    """Soft scenes apply the operator with Jacobi-CG; stiff ones assemble (for GAMG, or in 2D
+    above DIRECT_SOLVER_CFL the factorization)."""
     from pnetsim.integrators.implicit import MATRIX_FREE_CFL
 
     scene, soft = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
@@ -376,7 +471,7 @@ def test_the_newton_matrix_is_matrix_free_up_to_an_implicit_cfl_number_and_optio
     c = max(m.wave_speed() for m in soft.models)
     assert soft.implicit_cfl() == pytest.approx(c * 5e-3 / scene.domain.dx)
     assert soft.matrix_free and soft.snes.getKSP().getPC().getType() == "jacobi"
-    assert not stiff.matrix_free and stiff.snes.getKSP().getPC().getType() == "gamg"
+    assert not stiff.matrix_free and stiff.snes.getKSP().getPC().getType() == "cholesky"
     with petsc_options(**ASSEMBLED):
         _, assembled = build(_drop(dt=5e-3), comm=MPI.COMM_SELF)
     assert not assembled.matrix_free
