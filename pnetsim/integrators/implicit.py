@@ -383,7 +383,7 @@ class ImplicitIntegrator(ParticleGridStages):
         scoped: list[str] = []  # defaults only this SNES's setFromOptions reads
         if self.matrix_free:
             ksp.getPC().setType(PETSc.PC.Type.JACOBI)
-        elif self.direct_solver() and not opts.hasName("pc_type"):
+        elif self.direct_solver() and not opts.hasName("pc_type") and not opts.hasName("snes_mf"):
             scoped = self._set_direct_solver(ksp.getPC(), opts)
         else:
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
@@ -421,10 +421,11 @@ class ImplicitIntegrator(ParticleGridStages):
 
     def _set_direct_solver(self, pc: PETSc.PC, opts: PETSc.Options) -> list[str]:
         """Make ``pc`` the lagged Cholesky preconditioner (``DIRECT_SOLVER_CFL``); called only
-        where the user set no ``-pc_type``. The lag and, on more than one rank, the redundant
-        solver's inner preconditioner are PETSc options (petsc4py sets neither), put into the
-        database where the user set none: returns those this SNES's ``setFromOptions`` alone
-        should read (the lag), to take out again after it."""
+        where the user set no ``-pc_type`` (nor ``-snes_mf``, which has no matrix). The lag
+        and, on more than one rank, the redundant solver's inner preconditioner are PETSc
+        options (petsc4py sets neither), put into the database where the user set none:
+        returns those this SNES's ``setFromOptions`` alone should read (the lag), to take out
+        again after it."""
         ordering = PETSc.Mat.OrderingType.QMD
         if self.grid.comm.size == 1:
             pc.setType(PETSc.PC.Type.CHOLESKY)

@@ -291,6 +291,7 @@ def _lag(view: str) -> int:
         (1e10, 5e-3, {"snes_lag_preconditioner": "2"}, "cholesky", None, 2),
         (1e10, 5e-3, {"pc_type": "gamg"}, "gamg", 1, 1),
         (1e10, 5e-3, {"pc_type": "gamg", "pc_gamg_agg_nsmooths": "0"}, "gamg", 0, 1),
+        (1e10, 5e-3, {"snes_mf": ""}, "none", None, 1),  # no matrix: PETSc's meaning of it
     ],
 )
 def test_the_preconditioner_follows_the_cfl_number_and_the_command_line_wins(
@@ -298,8 +299,9 @@ def test_the_preconditioner_follows_the_cfl_number_and_the_command_line_wins(
 ):
     """2D assembled systems: GAMG, its aggregates smoothed above SMOOTHED_AGGREGATION_CFL;
     above DIRECT_SOLVER_CFL a Cholesky factorization in quotient minimum degree order,
-    refactored every third Newton iteration. -pc_type and the other options win, and the lag
-    pnetsim sets is not left in the options database for the next solver."""
+    refactored every third Newton iteration. -pc_type and the other options win (-snes_mf
+    leaves no matrix to factor), and the lag pnetsim sets is not left in the options database
+    for the next solver."""
     from petsc4py import PETSc
 
     from pnetsim.integrators.implicit import DIRECT_SOLVER_CFL, SMOOTHED_AGGREGATION_CFL
@@ -317,7 +319,7 @@ def test_the_preconditioner_follows_the_cfl_number_and_the_command_line_wins(
     assert imp.snes.getKSP().getPC().getType() == pc
     if smooths is not None:
         assert _gamg_smooths(view) == smooths
-    else:
+    elif pc == "cholesky":
         assert "matrix ordering: qmd" in view
     assert _lag(view) == lag
     assert not PETSc.Options().hasName("snes_lag_preconditioner")
