@@ -17,10 +17,11 @@ were retried), the growth of peak memory per particle once the implicit solver e
 blocks, work arrays: kB/p), and the wall-time split by stage; ``mat``: how often the matrix and
 its pattern were rebuilt in the timed steps (each time the active set changed; 0 matrix-free,
 where nothing is assembled); ``cfl``: the implicit CFL number c Δt / Δx, which picks the Newton
-matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG;
-``-pnetsim_matrix_free``). A case whose integrator warned that its F₀ tolerance allows a strain
-error above a material's yield strain (its result is then not faithful: runs/experiments,
-metal2d_stiff) gets the warning printed under the table.
+matrix (``op``: ``mf`` applied matrix-free with Jacobi-CG, ``aij`` assembled for GAMG or, in
+2D above c Δt / Δx = 250, the lagged Cholesky factorization; ``-pnetsim_matrix_free``). A
+case whose integrator warned that its F₀ tolerance allows a strain error above a material's
+yield strain (its result is then not faithful: runs/experiments, metal2d_stiff) gets the
+warning printed under the table.
 Extra cases: ``sand2d_coarse`` and ``sand2d_fine`` (Δx doubled and halved, 10 steps: KSP
 iterations at three resolutions), ``sand3d`` (run it at ``--ranks 1`` and ``2`` for the
 2-rank speedup), ``snow2d_impact`` (100 steps: the ball's impact and compaction, which the
@@ -30,7 +31,8 @@ default 40 steps of flight and landing leave out), ``sand3d_medium``/``sand3d_fi
 CG iterations per step grow), ``metal3d``, ``metal2d`` (``runs/metal2d.toml``, E = 1e7, at
 Δt = 1e-3) and ``metal2d_e3``/``metal2d_e10`` (its E and yield stress × 3 and × 10: c Δt / Δx
 51 and 94, around the end of the 2D matrix-free default), ``metal3d_e10`` and
-``metal3d_e100`` (metal3d's × 10 and × 100: 29 and 93, the 3D one). The JSON record also has
+``metal3d_e100`` (metal3d's × 10 and × 100: 29 and 93, the 3D one), ``metal2d_stiff_fine``
+(Δx halved, 4 steps: the 2D direct solver near its grid-size limit). The JSON record also has
 the peak resident set summed over ranks.
 PETSc options (e.g. ``-snes_type qn``) go to every implicit worker: a design is
 mostly options once the callbacks exist. ``--energy elastic|condensed|random|FILE.pt`` sets every
@@ -91,6 +93,9 @@ SCENES = {
     "snow2d": BenchCase("runs/snow2d.toml", 1e-3, 40, 200),
     "snow2d_impact": BenchCase("runs/snow2d.toml", 1e-3, 100, 200),
     "metal2d_stiff": BenchCase("runs/metal2d_stiff.toml", 1e-2, 10, 200, warm_up_on_copy=True),
+    "metal2d_stiff_fine": BenchCase(
+        "runs/metal2d_stiff.toml", 1e-2, 4, 50, dx_factor=0.5, warm_up_on_copy=True
+    ),
     "metal2d": BenchCase("runs/metal2d.toml", 1e-3, 20, 200),
     "metal2d_e3": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=3.0),
     "metal2d_e10": BenchCase("runs/metal2d.toml", 1e-3, 20, 200, stiffness=10.0),

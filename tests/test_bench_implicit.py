@@ -273,9 +273,9 @@ def test_a_failed_explicit_bench_worker_is_one_line_too():
 
 
 def test_the_warm_up_on_a_copy_leaves_the_timed_particles_at_their_first_step():
-    """metal2d_stiff's warm-up runs on a copy (its first step is the impact, which the timed
-    steps must include): the particles the timed integrator gets are untouched, and the copy
-    did step (a falling block moved)."""
+    """metal2d_stiff's warm-up (and its fine grid's) runs on a copy (its first step is the
+    impact, which the timed steps must include): the particles the timed integrator gets are
+    untouched, and the copy did step (a falling block moved)."""
     import numpy as np
     from conftest import scene_dict
     from mpi4py import MPI
@@ -285,8 +285,9 @@ def test_the_warm_up_on_a_copy_leaves_the_timed_particles_at_their_first_step():
     from pnetsim.sampling import sample_particles
     from pnetsim.simulation import grid_for_scene
 
-    assert SCENES["metal2d_stiff"].warm_up_on_copy
-    assert not any(c.warm_up_on_copy for k, c in SCENES.items() if k != "metal2d_stiff")
+    stiff = ("metal2d_stiff", "metal2d_stiff_fine")
+    assert all(SCENES[k].warm_up_on_copy for k in stiff)
+    assert not any(c.warm_up_on_copy for k, c in SCENES.items() if k not in stiff)
     data = scene_dict(2, integrator={"type": "implicit", "dt": 1e-3})
     data["bodies"][0]["velocity"] = [0.0, -1.0]
     scene = scene_from_dict(data)

@@ -198,8 +198,9 @@ DIRECT_SOLVER_CFL = 250.0
 #: against 3.53 s with GAMG.
 DIRECT_SOLVER_LAG = 3
 #: The direct solver's size limit, in grid DOFs (nodes × 2; the active ones are fewer): 2D fill
-#: grows as n log n and the factorization as n^1.5, GAMG's work as n. An estimate, not a
-#: measurement: 4.5 times metal2d_stiff's 66 k, where the factorization is 2.9 times faster.
+#: grows as n log n and the factorization as n^1.5, GAMG's work as n. At 263 k (the bench's
+#: metal2d_stiff_fine, Δx halved: 58 k unknowns) the factorization was still 2.8× faster (86
+#: against 239 s per step, both with cutbacks); the limit itself is not measured.
 DIRECT_SOLVER_MAX_DOFS = 300_000
 #: CG's relative tolerance: inexact Newton steps (the velocity criterion, not the linear solve,
 #: decides when a step is done). 1e-1 since Newton starts from the previous acceleration:
