@@ -1221,6 +1221,38 @@ def test_one_and_two_ranks_agree_to_the_solver_tolerance():
     par.destroy()
 
 
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree_in_3d():
+    """The 3D matrix-free path (its products, the gather of F(v), the stress scatter) on a
+    sand block across the ranks' split (PETSc cuts this grid along y, between the nodes at
+    y = 0.5 and 0.5625): positions and accelerations as on one rank."""
+    comm = MPI.COMM_WORLD
+    data = scene_dict(
+        3,
+        domain={"size": [1.0, 1.0, 1.0], "dx": 1.0 / 16},
+        materials={"m": SAND},
+        boundary={"default": "separate", "z_min": "sticky"},
+        particles={"per_cell": 8, "jitter": 0.25, "seed": 1},
+        bodies=[_box(3, [0.4, 0.45, 3 / 16], [0.62, 0.75, 0.5])],
+        integrator={"dt": 1e-3, "type": "implicit", "tolerance": 1e-7, "gravity": [0, 0, -9.81]},
+        time={"end": 0.1},
+    )
+    scene, serial = build(data, comm=MPI.COMM_SELF)
+    _, par = build(data, comm=comm)
+    assert_all_ranks(par.matrix_free, "matrix-free")
+    for _ in range(5):
+        serial.step(scene.integrator.dt)
+        par.step(scene.integrator.dt)
+    a, b = gather_by_id(serial.particles, MPI.COMM_SELF), gather_by_id(par.particles, comm)
+    err = np.abs(a["x"] - b["x"]).max()
+    assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
+    err = np.abs(a["accel"] - b["accel"]).max() / np.abs(a["accel"]).max()
+    assert_all_ranks(err < 1e-5, f"relative accel difference {err}")
+    assert_all_ranks(len(par.particles) > 0 or comm.size == 1, "every rank holds particles")
+    serial.destroy()
+    par.destroy()
+
+
 def test_a_body_resting_on_a_separating_floor_stays_and_one_moving_away_leaves():
     data = scene_dict(
         2,
