@@ -222,13 +222,21 @@ def _default_options(prefix: str, values: dict[str, str]) -> None:
     option behind; and marked as read (a query does that), so that a hierarchy of one level,
     which has no smoothers to read them, does not make PETSc list pnetsim's own defaults as
     unused options at exit."""
-    opts = PETSc.Options()
-    if opts.getString(prefix + "pc_type", "gamg") != "gamg":
+    if PETSc.Options().getString(prefix + "pc_type", "gamg") != "gamg":
         return
+    _put_unset(prefix, values)
+
+
+def _put_unset(prefix: str, values: dict[str, str]) -> list[str]:
+    """Put ``values`` under ``prefix`` into PETSc's options database where the user set none,
+    each marked as read; returns the keys it put there."""
+    opts, put = PETSc.Options(), []
     for key, value in values.items():
         if not opts.hasName(prefix + key):
             opts.setValue(prefix + key, value)
             opts.getString(prefix + key)
+            put.append(prefix + key)
+    return put
 
 
 def _global_max_abs(a: np.ndarray, comm: MPI.Comm) -> float:
@@ -385,7 +393,7 @@ class ImplicitIntegrator(ParticleGridStages):
         if self.matrix_free:
             ksp.getPC().setType(PETSc.PC.Type.JACOBI)
         elif self.direct_solver() and not opts.hasName("pc_type") and not opts.hasName("snes_mf"):
-            scoped = self._set_direct_solver(ksp.getPC(), opts)
+            scoped = self._set_direct_solver(ksp.getPC())
         else:
             ksp.getPC().setType(PETSc.PC.Type.GAMG)
             ksp.getPC().setGAMGSmooths(self.gamg_smooths())
@@ -420,7 +428,7 @@ class ImplicitIntegrator(ParticleGridStages):
         self._monitor = option_bool(MONITOR_OPTION, False)
         return snes
 
-    def _set_direct_solver(self, pc: PETSc.PC, opts: PETSc.Options) -> list[str]:
+    def _set_direct_solver(self, pc: PETSc.PC) -> list[str]:
         """Make ``pc`` the lagged Cholesky preconditioner (``DIRECT_SOLVER_CFL``); called only
         where the user set no ``-pc_type`` (nor ``-snes_mf``, which has no matrix). The lag
         and, on more than one rank, the redundant solver's inner preconditioner are PETSc
@@ -433,15 +441,10 @@ class ImplicitIntegrator(ParticleGridStages):
             pc.setFactorOrdering(ordering)
         else:  # read at the redundant solver's set-up: they stay, like GAMG's smoother
             pc.setType(PETSc.PC.Type.REDUNDANT)
-            inner = {"pc_type": "cholesky", "pc_factor_mat_ordering_type": ordering}
-            for key, value in inner.items():
-                if not opts.hasName("redundant_" + key):
-                    opts.setValue("redundant_" + key, value)
-        lag = "snes_lag_preconditioner"
-        if opts.hasName(lag):
-            return []
-        opts.setValue(lag, str(DIRECT_SOLVER_LAG))
-        return [lag]
+            _put_unset(
+                "redundant_", {"pc_type": "cholesky", "pc_factor_mat_ordering_type": ordering}
+            )
+        return _put_unset("", {"snes_lag_preconditioner": str(DIRECT_SOLVER_LAG)})
 
     def _check_solver_options(self, snes: PETSc.SNES, opts: PETSc.Options) -> None:
         """Refuse, before any output, the solver options the implicit step cannot honour: a

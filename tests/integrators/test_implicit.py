@@ -1201,46 +1201,15 @@ def test_matrix_free_and_assembled_newton_reach_the_same_steps():
     assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
 
 
-@pytest.mark.mpi
-def test_one_and_two_ranks_agree_to_the_solver_tolerance():
+def _assert_one_and_two_ranks_agree(data: dict, steps: int, matrix_free: bool) -> None:
+    """Step ``data`` on one rank and on all of them: positions to 1e-6 Δx, the accelerations
+    (the next initial guess) to 1e-5, particles on every rank, the Newton matrix as
+    ``matrix_free`` says."""
     comm = MPI.COMM_WORLD
-    data = _column(tolerance=1e-7)  # above the energy line search's resolution (docs/scenes.md)
-    data["bodies"][0].update(lower=[0.42, 3 / 32], upper=[0.62, 0.4])  # across the split
     scene, serial = build(data, comm=MPI.COMM_SELF)
     _, par = build(data, comm=comm)
-    for _ in range(8):
-        serial.step(scene.integrator.dt)
-        par.step(scene.integrator.dt)
-    a, b = gather_by_id(serial.particles, MPI.COMM_SELF), gather_by_id(par.particles, comm)
-    err = np.abs(a["x"] - b["x"]).max()
-    assert_all_ranks(err < 1e-6 * scene.domain.dx, f"max position difference {err}")
-    err = np.abs(a["accel"] - b["accel"]).max() / np.abs(a["accel"]).max()
-    assert_all_ranks(err < 1e-5, f"relative accel difference {err}")  # the next initial guess
-    assert_all_ranks(len(par.particles) > 0 or comm.size == 1, "every rank holds particles")
-    serial.destroy()
-    par.destroy()
-
-
-@pytest.mark.mpi
-def test_one_and_two_ranks_agree_in_3d():
-    """The 3D matrix-free path (its products, the gather of F(v), the stress scatter) on a
-    sand block across the ranks' split (PETSc cuts this grid along y, between the nodes at
-    y = 0.5 and 0.5625): positions and accelerations as on one rank."""
-    comm = MPI.COMM_WORLD
-    data = scene_dict(
-        3,
-        domain={"size": [1.0, 1.0, 1.0], "dx": 1.0 / 16},
-        materials={"m": SAND},
-        boundary={"default": "separate", "z_min": "sticky"},
-        particles={"per_cell": 8, "jitter": 0.25, "seed": 1},
-        bodies=[_box(3, [0.4, 0.45, 3 / 16], [0.62, 0.75, 0.5])],
-        integrator={"dt": 1e-3, "type": "implicit", "tolerance": 1e-7, "gravity": [0, 0, -9.81]},
-        time={"end": 0.1},
-    )
-    scene, serial = build(data, comm=MPI.COMM_SELF)
-    _, par = build(data, comm=comm)
-    assert_all_ranks(par.matrix_free, "matrix-free")
-    for _ in range(5):
+    assert_all_ranks(par.matrix_free == matrix_free, f"matrix_free is {par.matrix_free}")
+    for _ in range(steps):
         serial.step(scene.integrator.dt)
         par.step(scene.integrator.dt)
     a, b = gather_by_id(serial.particles, MPI.COMM_SELF), gather_by_id(par.particles, comm)
@@ -1251,6 +1220,31 @@ def test_one_and_two_ranks_agree_in_3d():
     assert_all_ranks(len(par.particles) > 0 or comm.size == 1, "every rank holds particles")
     serial.destroy()
     par.destroy()
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree_to_the_solver_tolerance():
+    data = _column(tolerance=1e-7)  # above the energy line search's resolution (docs/scenes.md)
+    data["bodies"][0].update(lower=[0.42, 3 / 32], upper=[0.62, 0.4])  # across the split
+    _assert_one_and_two_ranks_agree(data, steps=8, matrix_free=True)
+
+
+@pytest.mark.mpi
+def test_one_and_two_ranks_agree_in_3d():
+    """The 3D matrix-free path (its products, the gather of F(v), the stress scatter) on a
+    sand block across the ranks' split (PETSc cuts this grid along y, between the nodes at
+    y = 0.5 and 0.5625): positions and accelerations as on one rank."""
+    data = scene_dict(
+        3,
+        domain={"size": [1.0, 1.0, 1.0], "dx": 1.0 / 16},
+        materials={"m": SAND},
+        boundary={"default": "separate", "z_min": "sticky"},
+        particles={"per_cell": 8, "jitter": 0.25, "seed": 1},
+        bodies=[_box(3, [0.4, 0.45, 3 / 16], [0.62, 0.75, 0.5])],
+        integrator={"dt": 1e-3, "type": "implicit", "tolerance": 1e-7, "gravity": [0, 0, -9.81]},
+        time={"end": 0.1},
+    )
+    _assert_one_and_two_ranks_agree(data, steps=5, matrix_free=True)
 
 
 def test_a_body_resting_on_a_separating_floor_stays_and_one_moving_away_leaves():
